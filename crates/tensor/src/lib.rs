@@ -1,0 +1,2 @@
+//! avblip-tensor
+pub mod quant;
