@@ -1,0 +1,103 @@
+//! `y = x · Wᵀ + b` with PyTorch `[out, in]` weights, through faer.
+//!
+//! This file is the only place that talks to faer, so faer's API churn
+//! (0.20 → 0.21 swapped alpha/beta) touches nothing else.
+//!
+//! Determinism: the output columns are cut into blocks of [`COL_BLOCK`]
+//! (a constant, not a function of the thread count); each block is one
+//! sequential faer product. Rayon only decides which thread runs a block, so
+//! every output element is computed by the same instructions whatever the
+//! number of threads.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// Output columns per task. Large enough that re-reading `x` per block is
+/// cheap (1/COL_BLOCK of the flops), small enough to feed two cores on
+/// Q-former-sized layers (768 columns → 6 blocks).
+pub const COL_BLOCK: usize = 128;
+
+/// `y[m, n] = x[m, k] · w[n, k]ᵀ (+ bias[n])`, all row-major.
+///
+/// # Panics
+/// If a slice is shorter than its stated shape.
+pub fn linear(x: &[f32], m: usize, k: usize, w: &[f32], bias: Option<&[f32]>, n: usize, y: &mut [f32]) {
+    assert!(x.len() >= m * k, "linear: x has {} values, shape [{m}, {k}]", x.len());
+    assert!(w.len() >= n * k, "linear: w has {} values, shape [{n}, {k}]", w.len());
+    assert!(y.len() >= m * n, "linear: y has {} values, shape [{m}, {n}]", y.len());
+    if let Some(b) = bias {
+        assert!(b.len() >= n, "linear: bias has {} values, expected {n}", b.len());
+    }
+    let y = &mut y[..m * n];
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        for row in y.chunks_exact_mut(n) {
+            match bias {
+                Some(b) => row.copy_from_slice(&b[..n]),
+                None => row.fill(0.0),
+            }
+        }
+        return;
+    }
+    let x = MatRef::from_row_major_slice(&x[..m * k], m, k);
+    // Cut y into column blocks: disjoint mutable views, one task each.
+    let mut blocks = Vec::with_capacity(n.div_ceil(COL_BLOCK));
+    let mut rest = MatMut::from_row_major_slice_mut(y, m, n);
+    let mut j0 = 0;
+    while j0 < n {
+        let nb = COL_BLOCK.min(n - j0);
+        let (head, tail) = rest.split_at_col_mut(nb);
+        blocks.push((j0, head));
+        rest = tail;
+        j0 += nb;
+    }
+    let run = |(j0, mut dst): (usize, MatMut<'_, f32>)| {
+        let nb = dst.ncols();
+        let wb = MatRef::from_row_major_slice(&w[j0 * k..(j0 + nb) * k], nb, k);
+        matmul(dst.as_mut(), Accum::Replace, x, wb.transpose(), 1.0f32, Par::Seq);
+        if let Some(b) = bias {
+            for i in 0..m {
+                for (j, v) in dst.as_mut().row_mut(i).iter_mut().enumerate() {
+                    *v += b[j0 + j];
+                }
+            }
+        }
+    };
+    if blocks.len() == 1 || rayon::current_num_threads() == 1 {
+        blocks.into_iter().for_each(run);
+    } else {
+        blocks.into_par_iter().for_each(run);
+    }
+}
+
+/// Reference twin of [`linear`]: the textbook triple loop, accumulating in f64.
+pub fn linear_ref(x: &[f32], m: usize, k: usize, w: &[f32], bias: Option<&[f32]>, n: usize, y: &mut [f32]) {
+    for i in 0..m {
+        for j in 0..n {
+            let mut acc = bias.map_or(0.0, |b| b[j] as f64);
+            for p in 0..k {
+                acc += x[i * k + p] as f64 * w[j * k + p] as f64;
+            }
+            y[i * n + j] = acc as f32;
+        }
+    }
+}
+
+/// `c[m, n] = a[m, k] · b[k, n]`, all row-major (used by tests and small
+/// non-weight products).
+pub fn matmul_nn(a: &[f32], m: usize, k: usize, b: &[f32], n: usize, c: &mut [f32]) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let dst = MatMut::from_row_major_slice_mut(&mut c[..m * n], m, n);
+    if k == 0 {
+        c[..m * n].fill(0.0);
+        return;
+    }
+    let a = MatRef::from_row_major_slice(&a[..m * k], m, k);
+    let b = MatRef::from_row_major_slice(&b[..k * n], k, n);
+    matmul(dst, Accum::Replace, a, b, 1.0f32, Par::Seq);
+}

@@ -1,0 +1,160 @@
+//! Every kernel against its scalar reference twin, over awkward sizes.
+
+use avblip_tensor::attention::{attention, attention_ref, AttnDims, Mask};
+use avblip_tensor::matmul::{linear, linear_ref, COL_BLOCK};
+use avblip_tensor::ops::*;
+use avblip_tensor::ThreadPool;
+
+/// Small deterministic generator (xorshift) so tests need no rand crate.
+struct Rng(u64);
+impl Rng {
+    fn next_f32(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.next_f32()).collect()
+    }
+}
+
+fn assert_close(got: &[f32], want: &[f32], atol: f32, rtol: f32, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths differ");
+    let mut bad = Vec::new();
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        if !((g - w).abs() <= atol + rtol * w.abs()) {
+            bad.push((i, g, w));
+        }
+    }
+    assert!(bad.is_empty(), "{what}: {} mismatches, first {:?}", bad.len(), &bad[..bad.len().min(5)]);
+}
+
+const SIZES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (1, 7, 13),
+    (1, 300, 33),
+    (2, 1, 9),
+    (3, 129, 17),
+    (16, 1, 1),
+    (63, 2, 10),
+    (5, 2 * COL_BLOCK + 3, 65),
+    (0, 4, 4),
+    (4, 0, 4),
+    (4, 5, 0),
+    (0, 0, 4),
+];
+
+#[test]
+fn linear_matches_reference() {
+    let pool = ThreadPool::new(2).unwrap();
+    let mut rng = Rng(1);
+    for &(m, n, k) in SIZES {
+        let (x, w, b) = (rng.vec(m * k), rng.vec(n * k), rng.vec(n));
+        for bias in [None, Some(&b[..])] {
+            let mut got = vec![f32::NAN; m * n];
+            let mut want = vec![0.0; m * n];
+            pool.install(|| linear(&x, m, k, &w, bias, n, &mut got));
+            linear_ref(&x, m, k, &w, bias, n, &mut want);
+            assert_close(&got, &want, 1e-5, 1e-5, &format!("linear m={m} n={n} k={k} bias={}", bias.is_some()));
+        }
+    }
+}
+
+#[test]
+fn linear_is_bitwise_identical_at_1_and_2_threads() {
+    let (p1, p2) = (ThreadPool::new(1).unwrap(), ThreadPool::new(2).unwrap());
+    let mut rng = Rng(2);
+    for &(m, n, k) in &[(1, 1000, 300), (37, 700, 129), (64, 2 * COL_BLOCK + 1, 256)] {
+        let (x, w, b) = (rng.vec(m * k), rng.vec(n * k), rng.vec(n));
+        let (mut y1, mut y2) = (vec![0.0; m * n], vec![0.0; m * n]);
+        p1.install(|| linear(&x, m, k, &w, Some(&b), n, &mut y1));
+        p2.install(|| linear(&x, m, k, &w, Some(&b), n, &mut y2));
+        assert!(y1.iter().zip(&y2).all(|(a, b)| a.to_bits() == b.to_bits()), "m={m} n={n} k={k}");
+    }
+}
+
+#[test]
+fn attention_matches_reference() {
+    let pool = ThreadPool::new(2).unwrap();
+    let mut rng = Rng(3);
+    for &(lq, lk, heads, d) in &[(1, 1, 1, 1), (1, 17, 4, 8), (5, 5, 2, 7), (32, 100, 12, 64), (3, 9, 3, 13), (0, 4, 2, 4), (2, 0, 2, 4)] {
+        let w = heads * d;
+        let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
+        let bias: Vec<f32> = (0..lk).map(|j| if j % 3 == 1 { f32::MIN } else { 0.1 * j as f32 }).collect();
+        let masks = [
+            Mask::default(),
+            Mask { causal_past: Some(lk.saturating_sub(lq)), key_bias: None },
+            Mask { causal_past: None, key_bias: Some(&bias) },
+            Mask { causal_past: Some(lk.saturating_sub(lq)), key_bias: Some(&bias) },
+        ];
+        for (mi, mask) in masks.iter().enumerate() {
+            let dims = AttnDims { lq, lk, heads, head_dim: d };
+            let (mut got, mut want) = (vec![f32::NAN; lq * w], vec![0.0; lq * w]);
+            pool.install(|| attention(&q, &k, &v, dims, 0.37, *mask, &mut got));
+            attention_ref(&q, &k, &v, dims, 0.37, *mask, &mut want);
+            assert_close(&got, &want, 1e-5, 1e-4, &format!("attention lq={lq} lk={lk} h={heads} d={d} mask#{mi}"));
+        }
+    }
+}
+
+#[test]
+fn attention_is_bitwise_identical_at_1_and_2_threads() {
+    let (p1, p2) = (ThreadPool::new(1).unwrap(), ThreadPool::new(2).unwrap());
+    let mut rng = Rng(4);
+    let (lq, lk, heads, d) = (7, 50, 4, 16);
+    let (q, k, v) = (rng.vec(lq * heads * d), rng.vec(lk * heads * d), rng.vec(lk * heads * d));
+    let dims = AttnDims { lq, lk, heads, head_dim: d };
+    let mask = Mask { causal_past: Some(lk - lq), key_bias: None };
+    let (mut a, mut b) = (vec![0.0; lq * heads * d], vec![0.0; lq * heads * d]);
+    p1.install(|| attention(&q, &k, &v, dims, 0.25, mask, &mut a));
+    p2.install(|| attention(&q, &k, &v, dims, 0.25, mask, &mut b));
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+#[test]
+fn rowwise_kernels_match_reference() {
+    let pool = ThreadPool::new(2).unwrap();
+    let mut rng = Rng(5);
+    for &(rows, d) in &[(1, 1), (1, 7), (3, 33), (40, 16), (0, 8), (5, 768)] {
+        let x: Vec<f32> = rng.vec(rows * d).iter().map(|v| v * 4.0 + 1.0).collect();
+        let (g, b) = (rng.vec(d), rng.vec(d));
+        for (gamma, beta) in [(None, None), (Some(&g[..]), Some(&b[..]))] {
+            let (mut got, mut want) = (x.clone(), x.clone());
+            pool.install(|| layer_norm(&mut got, d, gamma, beta, 1e-5));
+            layer_norm_ref(&mut want, d, gamma, beta, 1e-5);
+            assert_close(&got, &want, 1e-6, 1e-5, &format!("layer_norm {rows}x{d}"));
+        }
+        let (mut got, mut want) = (x.clone(), x.clone());
+        softmax(&mut got, d);
+        softmax_ref(&mut want, d);
+        assert_close(&got, &want, 1e-7, 1e-5, &format!("softmax {rows}x{d}"));
+        let (mut got, mut want) = (x.clone(), x.clone());
+        log_softmax(&mut got, d);
+        log_softmax_ref(&mut want, d);
+        assert_close(&got, &want, 1e-5, 1e-5, &format!("log_softmax {rows}x{d}"));
+        let mut got = x.clone();
+        pool.install(|| gelu(&mut got));
+        let want: Vec<f32> = x.iter().map(|&v| gelu_ref(v)).collect();
+        assert_close(&got, &want, 0.0, 0.0, &format!("gelu {rows}x{d}"));
+    }
+}
+
+#[test]
+fn gelu_is_the_erf_variant() {
+    // torch.nn.functional.gelu(torch.tensor([1.0, -0.5, 3.0], dtype=torch.float64))
+    let mut x = [1.0f32, -0.5, 3.0];
+    gelu(&mut x);
+    let want = [0.8413447460685429f32, -0.15426876936299347, 2.9959502038438135];
+    assert_close(&x, &want, 0.0, 1e-7, "gelu values");
+    // The tanh approximation differs here by ~1.6e-4 — enough to tell them apart.
+    assert!((gelu_ref(1.0) - 0.841192f32).abs() > 1e-4);
+}
+
+#[test]
+fn relu_keeps_nan() {
+    let mut x = [-1.0f32, 0.0, 2.0, f32::NAN];
+    relu(&mut x);
+    assert_eq!(&x[..3], &[0.0, 0.0, 2.0]);
+    assert!(x[3].is_nan());
+}
