@@ -1,1 +1,183 @@
-fn main() {}
+//! `avblip`: the command-line front end. `avblip --help` lists the commands.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use avblip_model::generate::{generate, GenerationConfig, Prefix};
+use avblip_model::OptModel;
+use avblip_tensor::ThreadPool;
+use avblip_tokenizer::Tokenizer;
+use clap::{Args, Parser, Subcommand};
+use serde_json::json;
+
+/// avblip: BLIP-2 / OPT inference on the CPU, token-exact with Hugging Face
+/// transformers.
+///
+/// Models are directories written by transformers' `save_pretrained`
+/// (config.json + safetensors + tokenizer files).
+#[derive(Parser)]
+#[command(name = "avblip", version, propagate_version = true)]
+struct Cli {
+    /// Worker threads (default: AVBLIP_NUM_THREADS, else the number of physical cores).
+    #[arg(long, global = true, value_name = "T")]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Tokenize text with a model's tokenizer (GPT-2 byte-level BPE).
+    ///
+    /// DIR holds tokenizer.json, or vocab.json + merges.txt (+ tokenizer_config.json).
+    /// BOS is prepended when the tokenizer config says so (OPT does); a directory
+    /// with only vocab.json + merges.txt adds none (plain GPT-2).
+    ///
+    /// Example: avblip tokenize --tokenizer tests/fixtures/opt/tiny-preln --text "pick fish" --json
+    Tokenize(TokenizeArgs),
+    /// Generate text with an OPT model, greedy or beam search, as HF `generate`.
+    ///
+    /// Example:
+    ///   avblip generate --model tests/fixtures/opt/tiny-preln --prompt "Hello" --num-beams 4 --json
+    ///
+    /// --json prints {"ids": [generated ids, prompt excluded, EOS included if produced],
+    /// "text": decoded ids without special tokens}.
+    Generate(GenerateArgs),
+}
+
+#[derive(Args)]
+struct TokenizeArgs {
+    /// Directory with the tokenizer files.
+    #[arg(long, value_name = "DIR")]
+    tokenizer: PathBuf,
+    /// The text to encode.
+    #[arg(long)]
+    text: String,
+    /// Print {"ids": [...]} instead of one id per space.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct GenerateArgs {
+    /// OPT model directory (save_pretrained layout).
+    #[arg(long, value_name = "DIR")]
+    model: PathBuf,
+    /// Prompt text, tokenized with the model directory's tokenizer (BOS added as its config says).
+    #[arg(long, conflicts_with = "prompt_ids", required_unless_present = "prompt_ids")]
+    prompt: Option<String>,
+    /// Prompt as comma-separated token ids, used as given (e.g. 2,31414,232).
+    #[arg(long, value_name = "IDS", value_delimiter = ',')]
+    prompt_ids: Option<Vec<u32>>,
+    /// Tokens to generate at most.
+    #[arg(long, default_value_t = 20, value_name = "N")]
+    max_new_tokens: usize,
+    /// EOS is blocked until this many tokens were generated.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    min_new_tokens: usize,
+    /// Beams (1 = greedy).
+    #[arg(long, default_value_t = 1, value_name = "K")]
+    num_beams: usize,
+    /// Beam score = sum of log-probs / length^A.
+    #[arg(long, default_value_t = 1.0, value_name = "A")]
+    length_penalty: f32,
+    /// HF repetition penalty (1.0 = off).
+    #[arg(long, default_value_t = 1.0, value_name = "P")]
+    repetition_penalty: f32,
+    /// End-of-sequence id; repeat for several (default: generation_config.json, then config.json).
+    #[arg(long, value_name = "ID")]
+    eos_token_id: Vec<u32>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let pool = ThreadPool::new(cli.threads.unwrap_or(0)).map_err(anyhow::Error::msg)?;
+    match cli.command {
+        Command::Tokenize(a) => tokenize(&a),
+        Command::Generate(a) => pool.install(|| generate_cmd(&a)),
+    }
+}
+
+fn tokenize(a: &TokenizeArgs) -> Result<()> {
+    let tok = Tokenizer::from_dir(&a.tokenizer)?;
+    let ids = tok.encode(&a.text);
+    if a.json {
+        println!("{}", json!({ "ids": ids }));
+    } else {
+        println!("{}", ids.iter().map(u32::to_string).collect::<Vec<_>>().join(" "));
+    }
+    Ok(())
+}
+
+/// EOS ids: the flag, else generation_config.json, else config.json.
+fn eos_ids(dir: &Path, flag: &[u32], model: &OptModel) -> Result<Vec<u32>> {
+    if !flag.is_empty() {
+        return Ok(flag.to_vec());
+    }
+    let gen_path = dir.join("generation_config.json");
+    if gen_path.is_file() {
+        let v: serde_json::Value = avblip_loader::read_json(&gen_path)?;
+        let ids = avblip_model::generate::ids_from_json(v.get("eos_token_id"));
+        if !ids.is_empty() {
+            return Ok(ids);
+        }
+    }
+    Ok(model.config.eos_ids())
+}
+
+fn generate_cmd(a: &GenerateArgs) -> Result<()> {
+    let (model, _ckpt) = OptModel::from_dir(&a.model).with_context(|| format!("loading model {}", a.model.display()))?;
+    let tokenizer = match Tokenizer::from_dir(&a.model) {
+        Ok(t) => Some(t),
+        Err(e) if a.prompt.is_some() => return Err(e).context("--prompt needs the model directory's tokenizer"),
+        Err(_) => None,
+    };
+    let ids = match (&a.prompt, &a.prompt_ids) {
+        (Some(text), _) => tokenizer.as_ref().expect("checked").encode(text),
+        (None, Some(ids)) => ids.clone(),
+        (None, None) => bail!("give --prompt or --prompt-ids"),
+    };
+    let cfg = GenerationConfig {
+        max_new_tokens: a.max_new_tokens,
+        min_new_tokens: a.min_new_tokens,
+        num_beams: a.num_beams,
+        length_penalty: a.length_penalty,
+        repetition_penalty: a.repetition_penalty,
+        eos_token_ids: eos_ids(&a.model, &a.eos_token_id, &model)?,
+    };
+    if ids.len() + cfg.max_new_tokens > model.max_positions() {
+        bail!(
+            "prompt of {} tokens + --max-new-tokens {} exceeds the model's {} positions (max_position_embeddings in {})",
+            ids.len(),
+            cfg.max_new_tokens,
+            model.max_positions(),
+            a.model.join("config.json").display()
+        );
+    }
+    let prefix = Prefix::from_ids(&model, &ids)?;
+    let out = generate(&model, &prefix, &cfg, false)?;
+    let text = tokenizer.as_ref().map(|t| t.decode(&out.ids, true));
+    if a.json {
+        println!("{}", json!({ "ids": out.ids, "text": text }));
+    } else {
+        match text {
+            Some(t) => println!("{t}"),
+            None => println!("{}", out.ids.iter().map(u32::to_string).collect::<Vec<_>>().join(" ")),
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,553 @@
+//! OPT decoder, as Hugging Face `OPTForCausalLM`
+//! (`transformers/models/opt/modeling_opt.py`; ARCH_SPEC §2).
+//!
+//! Every configuration HF supports: pre-LN (`do_layer_norm_before`, 125m,
+//! 1.3b, 2.7b, …) and post-LN (350m), `word_embed_proj_dim ≠ hidden_size`
+//! with `project_in`/`project_out`, learned positions with offset 2, ReLU FFN,
+//! final LayerNorm, and an `lm_head` tied to `embed_tokens` when the
+//! checkpoint has none.
+//!
+//! The forward pass runs a batch of `b` sequences of `t` new positions each,
+//! all with the same number of cached positions (what greedy and beam search
+//! need), against a preallocated [`KvCache`].
+
+use std::path::{Path, PathBuf};
+
+use avblip_loader::{read_json, Checkpoint, LoadError, VarBuilder};
+use avblip_tensor::attention::{attention, AttnDims, Mask};
+use avblip_tensor::{matmul, ops, Buffer};
+use serde::Deserialize;
+
+use crate::nn::{LayerNorm, Linear};
+use crate::ModelError;
+
+/// `config.json` of an OPT model (HF `OPTConfig`, with its defaults).
+#[derive(Clone, Debug, Deserialize)]
+pub struct OptConfig {
+    /// Must be `"opt"` when present.
+    #[serde(default)]
+    pub model_type: Option<String>,
+    /// Rows of `embed_tokens`.
+    #[serde(default = "d_vocab")]
+    pub vocab_size: usize,
+    /// Model width.
+    #[serde(default = "d_hidden")]
+    pub hidden_size: usize,
+    /// Decoder layers.
+    #[serde(default = "d_layers")]
+    pub num_hidden_layers: usize,
+    /// FFN width.
+    #[serde(default = "d_ffn")]
+    pub ffn_dim: usize,
+    /// Attention heads.
+    #[serde(default = "d_heads")]
+    pub num_attention_heads: usize,
+    /// Positions (the table has 2 more rows).
+    #[serde(default = "d_pos")]
+    pub max_position_embeddings: usize,
+    /// Pre-LN (true) or post-LN (false, opt-350m).
+    #[serde(default = "d_true")]
+    pub do_layer_norm_before: bool,
+    /// Kept for old checkpoints: drops the final LayerNorm.
+    #[serde(default, rename = "_remove_final_layer_norm")]
+    pub remove_final_layer_norm: bool,
+    /// Width of the token embeddings (defaults to `hidden_size`).
+    #[serde(default)]
+    pub word_embed_proj_dim: Option<usize>,
+    /// Only `"relu"` is used by released OPT models.
+    #[serde(default = "d_act")]
+    pub activation_function: String,
+    /// Bias on the linear layers.
+    #[serde(default = "d_true")]
+    pub enable_bias: bool,
+    /// LayerNorm weights and biases.
+    #[serde(default = "d_true")]
+    pub layer_norm_elementwise_affine: bool,
+    /// BOS id.
+    #[serde(default = "d_bos")]
+    pub bos_token_id: u32,
+    /// EOS id (a number or a list in some configs).
+    #[serde(default)]
+    pub eos_token_id: Option<serde_json::Value>,
+    /// PAD id.
+    #[serde(default = "d_pad")]
+    pub pad_token_id: Option<u32>,
+    /// Whether `lm_head` shares `embed_tokens`.
+    #[serde(default = "d_true")]
+    pub tie_word_embeddings: bool,
+}
+
+fn d_vocab() -> usize {
+    50272
+}
+fn d_hidden() -> usize {
+    768
+}
+fn d_layers() -> usize {
+    12
+}
+fn d_ffn() -> usize {
+    3072
+}
+fn d_heads() -> usize {
+    12
+}
+fn d_pos() -> usize {
+    2048
+}
+fn d_true() -> bool {
+    true
+}
+fn d_act() -> String {
+    "relu".into()
+}
+fn d_bos() -> u32 {
+    2
+}
+fn d_pad() -> Option<u32> {
+    Some(1)
+}
+
+/// Positions reserved at the start of the position table (HF's `offset = 2`).
+pub const POSITION_OFFSET: usize = 2;
+/// `nn.LayerNorm` default epsilon (OPT passes none).
+pub const LAYER_NORM_EPS: f32 = 1e-5;
+
+impl OptConfig {
+    /// Width of the token embeddings and of `lm_head`'s input.
+    pub fn embed_dim(&self) -> usize {
+        self.word_embed_proj_dim.unwrap_or(self.hidden_size)
+    }
+
+    /// Width of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads
+    }
+
+    /// EOS ids declared by the config (a number or a list).
+    pub fn eos_ids(&self) -> Vec<u32> {
+        crate::generate::ids_from_json(self.eos_token_id.as_ref())
+    }
+
+    /// Checks the values the forward pass relies on.
+    pub fn validate(&self, path: &Path) -> Result<(), LoadError> {
+        let err = |m: String| Err(LoadError::config(path, m));
+        if let Some(t) = &self.model_type
+            && t != "opt"
+        {
+            return err(format!("model_type is \"{t}\"; this loader reads OPT models (\"opt\")"));
+        }
+        if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
+            return err(format!(
+                "hidden_size {} is not divisible by num_attention_heads {}",
+                self.hidden_size, self.num_attention_heads
+            ));
+        }
+        if self.activation_function != "relu" {
+            return err(format!("activation_function \"{}\" is not supported (OPT uses \"relu\")", self.activation_function));
+        }
+        if self.vocab_size == 0 || self.hidden_size == 0 || self.max_position_embeddings == 0 {
+            return err("vocab_size, hidden_size and max_position_embeddings must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// One `OPTDecoderLayer`.
+#[derive(Debug)]
+pub struct OptLayer {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    self_attn_layer_norm: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    final_layer_norm: LayerNorm,
+}
+
+/// `OPTForCausalLM` at inference.
+#[derive(Debug)]
+pub struct OptModel {
+    /// The configuration.
+    pub config: OptConfig,
+    embed_tokens: Buffer,
+    embed_positions: Buffer,
+    project_in: Option<Linear>,
+    project_out: Option<Linear>,
+    layers: Vec<OptLayer>,
+    final_layer_norm: Option<LayerNorm>,
+    lm_head: Buffer,
+    /// Where the decoder's tensors were found (`model.decoder`, `decoder`, …).
+    pub prefix: String,
+}
+
+/// Name prefixes under which checkpoints store the decoder, and their `lm_head`.
+const LAYOUTS: &[(&str, &str)] = &[
+    ("model.decoder", "lm_head.weight"),
+    ("decoder", "lm_head.weight"),
+    ("language_model.model.decoder", "language_model.lm_head.weight"),
+    ("model.language_model", "lm_head.weight"), // transformers 5 BLIP-2 layout
+];
+
+impl OptModel {
+    /// Loads a `save_pretrained` directory of an OPT model: `config.json` and
+    /// the safetensors weights.
+    pub fn from_dir(dir: &Path) -> Result<(Self, Checkpoint), ModelError> {
+        if !dir.is_dir() {
+            return Err(LoadError::NotFound { path: dir.to_path_buf(), what: "model directory does not exist".into() }.into());
+        }
+        let cfg_path = dir.join("config.json");
+        if !cfg_path.is_file() {
+            return Err(LoadError::NotFound { path: dir.to_path_buf(), what: "no config.json in the model directory".into() }.into());
+        }
+        let config: OptConfig = read_json(&cfg_path)?;
+        config.validate(&cfg_path)?;
+        let ckpt = Checkpoint::open(dir)?;
+        let model = Self::load(config, &ckpt, None)?;
+        Ok((model, ckpt))
+    }
+
+    /// Loads the decoder from `ckpt`, finding its prefix among the known
+    /// layouts unless `prefix` is given.
+    pub fn load(config: OptConfig, ckpt: &Checkpoint, prefix: Option<&str>) -> Result<Self, LoadError> {
+        let (prefix, head_name) = match prefix {
+            Some(p) => (p.to_string(), None),
+            None => {
+                let found = LAYOUTS.iter().find(|(p, _)| ckpt.contains(&format!("{p}.embed_tokens.weight")));
+                match found {
+                    Some((p, h)) => (p.to_string(), Some(*h)),
+                    None => {
+                        return Err(LoadError::MissingTensor {
+                            name: "embed_tokens.weight".into(),
+                            path: ckpt.root().to_path_buf(),
+                            hint: format!(
+                                " under any known prefix ({})",
+                                LAYOUTS.iter().map(|(p, _)| format!("{p}.")).collect::<Vec<_>>().join(", ")
+                            ),
+                        });
+                    }
+                }
+            }
+        };
+        let vb = VarBuilder::new(ckpt, &prefix);
+        let c = &config;
+        let (h, e, f) = (c.hidden_size, c.embed_dim(), c.ffn_dim);
+        let embed_tokens = vb.pp("embed_tokens").get("weight", &[c.vocab_size, e])?;
+        let embed_positions = vb.pp("embed_positions").get("weight", &[c.max_position_embeddings + POSITION_OFFSET, h])?;
+        let (project_in, project_out) = if e != h {
+            (
+                Some(Linear::load(&vb.pp("project_in"), e, h, false)?),
+                Some(Linear::load(&vb.pp("project_out"), h, e, false)?),
+            )
+        } else {
+            (None, None)
+        };
+        let affine = c.layer_norm_elementwise_affine;
+        let bias = c.enable_bias;
+        let mut layers = Vec::with_capacity(c.num_hidden_layers);
+        for i in 0..c.num_hidden_layers {
+            let l = vb.pp("layers").pp(i);
+            let a = l.pp("self_attn");
+            layers.push(OptLayer {
+                q_proj: Linear::load(&a.pp("q_proj"), h, h, bias)?,
+                k_proj: Linear::load(&a.pp("k_proj"), h, h, bias)?,
+                v_proj: Linear::load(&a.pp("v_proj"), h, h, bias)?,
+                out_proj: Linear::load(&a.pp("out_proj"), h, h, bias)?,
+                self_attn_layer_norm: LayerNorm::load(&l.pp("self_attn_layer_norm"), h, LAYER_NORM_EPS, affine)?,
+                fc1: Linear::load(&l.pp("fc1"), h, f, bias)?,
+                fc2: Linear::load(&l.pp("fc2"), f, h, bias)?,
+                final_layer_norm: LayerNorm::load(&l.pp("final_layer_norm"), h, LAYER_NORM_EPS, affine)?,
+            });
+        }
+        let final_layer_norm = if c.do_layer_norm_before && !c.remove_final_layer_norm {
+            Some(LayerNorm::load(&vb.pp("final_layer_norm"), h, LAYER_NORM_EPS, affine)?)
+        } else {
+            None
+        };
+        // lm_head: stored in some checkpoints, tied (absent) in most.
+        let head_candidates: Vec<String> = match head_name {
+            Some(n) => vec![n.to_string()],
+            None => vec!["lm_head.weight".into()],
+        };
+        let lm_head = match head_candidates.iter().find(|n| ckpt.contains(n)) {
+            Some(n) if !c.tie_word_embeddings || ckpt.contains(n) => ckpt.f32(n, &[c.vocab_size, e])?,
+            _ => embed_tokens.clone(),
+        };
+        Ok(OptModel {
+            config,
+            embed_tokens,
+            embed_positions,
+            project_in,
+            project_out,
+            layers,
+            final_layer_norm,
+            lm_head,
+            prefix,
+        })
+    }
+
+    /// Width of token embeddings (what a prefix of input embeddings must have).
+    pub fn embed_dim(&self) -> usize {
+        self.config.embed_dim()
+    }
+
+    /// Rows of the output distribution.
+    pub fn vocab_size(&self) -> usize {
+        self.config.vocab_size
+    }
+
+    /// The largest number of positions (prefix + generated) the model accepts.
+    pub fn max_positions(&self) -> usize {
+        self.config.max_position_embeddings
+    }
+
+    /// `embed_tokens(ids)`: `[ids.len(), embed_dim]`.
+    pub fn embed(&self, ids: &[u32]) -> Result<Vec<f32>, ModelError> {
+        let e = self.embed_dim();
+        let table = self.embed_tokens.as_slice();
+        let mut out = Vec::with_capacity(ids.len() * e);
+        for &id in ids {
+            let id = id as usize;
+            if id >= self.config.vocab_size {
+                return Err(ModelError::Input(format!(
+                    "token id {id} is outside the model's vocabulary of {} rows",
+                    self.config.vocab_size
+                )));
+            }
+            out.extend_from_slice(&table[id * e..(id + 1) * e]);
+        }
+        Ok(out)
+    }
+
+    /// A cache for `batch` sequences of up to `capacity` positions.
+    pub fn new_cache(&self, batch: usize, capacity: usize) -> KvCache {
+        KvCache::new(self.layers.len(), batch, capacity, self.config.hidden_size)
+    }
+
+    /// Runs `t` new positions of each of `b` sequences.
+    ///
+    /// `embeds`: `[b, t, embed_dim]` token embeddings (from [`OptModel::embed`]
+    /// or a caller's prefix). Positions continue after the `cache.len()`
+    /// cached ones. Returns logits `[b, vocab]` for the last position of each
+    /// sequence, or `[b, t, vocab]` when `all_logits`. When `hidden` is given,
+    /// it receives the hidden states HF reports (`output_hidden_states`): the
+    /// input to every layer, then the final output after the last LayerNorm /
+    /// `project_out` (ARCH_SPEC §2).
+    pub fn forward(
+        &self,
+        embeds: &[f32],
+        b: usize,
+        t: usize,
+        cache: &mut KvCache,
+        all_logits: bool,
+        mut hidden: Option<&mut Vec<Vec<f32>>>,
+    ) -> Result<Vec<f32>, ModelError> {
+        let c = &self.config;
+        let (h, e, heads, hd) = (c.hidden_size, self.embed_dim(), c.num_attention_heads, c.head_dim());
+        let past = cache.len;
+        if embeds.len() != b * t * e {
+            return Err(ModelError::Input(format!(
+                "input embeddings have {} values, expected {b}×{t}×{e}",
+                embeds.len()
+            )));
+        }
+        if b != cache.batch {
+            return Err(ModelError::Input(format!("batch of {b} sequences but the cache holds {}", cache.batch)));
+        }
+        if past + t > cache.capacity || past + t > c.max_position_embeddings {
+            return Err(ModelError::TooLong { positions: past + t, max: cache.capacity.min(c.max_position_embeddings) });
+        }
+        let rows = b * t;
+        // Token embeddings (+ project_in) + learned positions (offset 2).
+        let mut x = match &self.project_in {
+            Some(p) => p.forward(embeds, rows),
+            None => embeds.to_vec(),
+        };
+        let pos = self.embed_positions.as_slice();
+        for r in 0..rows {
+            let p = past + r % t + POSITION_OFFSET;
+            ops::add_inplace(&mut x[r * h..(r + 1) * h], &pos[p * h..(p + 1) * h]);
+        }
+        let scaling = (hd as f32).powf(-0.5);
+        let mut q = vec![0.0; rows * h];
+        let mut kv = vec![0.0; rows * h];
+        let mut ctx = vec![0.0; rows * h];
+        let mut tmp = vec![0.0; rows * h];
+        let mut ffn = vec![0.0; rows * c.ffn_dim];
+        for (li, layer) in self.layers.iter().enumerate() {
+            if let Some(hs) = hidden.as_deref_mut() {
+                hs.push(x.clone());
+            }
+            // --- self-attention block ---
+            let mut a = x.clone();
+            if c.do_layer_norm_before {
+                layer.self_attn_layer_norm.forward(&mut a);
+            }
+            layer.q_proj.forward_into(&a, rows, &mut q);
+            q.iter_mut().for_each(|v| *v *= scaling); // HF scales q before q·kᵀ
+            let lc = &mut cache.layers[li];
+            layer.k_proj.forward_into(&a, rows, &mut kv);
+            lc.write_k(&kv, t, past, h);
+            layer.v_proj.forward_into(&a, rows, &mut kv);
+            lc.write_v(&kv, t, past, h);
+            for s in 0..b {
+                let (k, v) = cache.seq(li, s, past + t);
+                let dims = AttnDims { lq: t, lk: past + t, heads, head_dim: hd };
+                let mask = Mask { causal_past: Some(past), key_bias: None };
+                attention(&q[s * t * h..(s + 1) * t * h], k, v, dims, 1.0, mask, &mut ctx[s * t * h..(s + 1) * t * h]);
+            }
+            layer.out_proj.forward_into(&ctx, rows, &mut tmp);
+            ops::add_inplace(&mut x, &tmp);
+            if !c.do_layer_norm_before {
+                layer.self_attn_layer_norm.forward(&mut x);
+            }
+            // --- feed-forward block ---
+            a.copy_from_slice(&x);
+            if c.do_layer_norm_before {
+                layer.final_layer_norm.forward(&mut a);
+            }
+            layer.fc1.forward_into(&a, rows, &mut ffn);
+            ops::relu(&mut ffn);
+            layer.fc2.forward_into(&ffn, rows, &mut tmp);
+            ops::add_inplace(&mut x, &tmp);
+            if !c.do_layer_norm_before {
+                layer.final_layer_norm.forward(&mut x);
+            }
+        }
+        cache.len = past + t;
+        // Final LayerNorm, project_out, then the (tied) head.
+        let keep: Vec<usize> = if all_logits { (0..rows).collect() } else { (0..b).map(|s| s * t + t - 1).collect() };
+        let mut last = Vec::with_capacity(keep.len() * h);
+        if let Some(hs) = hidden.as_deref_mut() {
+            let mut y = x.clone();
+            if let Some(ln) = &self.final_layer_norm {
+                ln.forward(&mut y);
+            }
+            hs.push(match &self.project_out {
+                Some(p) => p.forward(&y, rows),
+                None => y,
+            });
+        }
+        for &r in &keep {
+            last.extend_from_slice(&x[r * h..(r + 1) * h]);
+        }
+        if let Some(ln) = &self.final_layer_norm {
+            ln.forward(&mut last);
+        }
+        let last = match &self.project_out {
+            Some(p) => p.forward(&last, keep.len()),
+            None => last,
+        };
+        let v = c.vocab_size;
+        let mut logits = vec![0.0; keep.len() * v];
+        matmul::linear(&last, keep.len(), e, self.lm_head.as_slice(), None, v, &mut logits);
+        Ok(logits)
+    }
+}
+
+/// Per-layer keys and values for `batch` sequences, preallocated to
+/// `capacity` positions (one `[capacity, hidden]` buffer per sequence, so a
+/// beam reorder moves buffers and copies only the beams that fork).
+#[derive(Clone, Debug)]
+pub struct KvCache {
+    layers: Vec<LayerCache>,
+    batch: usize,
+    capacity: usize,
+    width: usize,
+    /// Cached positions (the same for every sequence).
+    len: usize,
+}
+
+#[derive(Clone, Debug)]
+struct LayerCache {
+    /// Per sequence: `[capacity, width]`.
+    k: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+}
+
+impl LayerCache {
+    fn write(bufs: &mut [Vec<f32>], src: &[f32], t: usize, past: usize, w: usize) {
+        for (s, buf) in bufs.iter_mut().enumerate() {
+            buf[past * w..(past + t) * w].copy_from_slice(&src[s * t * w..(s + 1) * t * w]);
+        }
+    }
+    fn write_k(&mut self, src: &[f32], t: usize, past: usize, w: usize) {
+        Self::write(&mut self.k, src, t, past, w);
+    }
+    fn write_v(&mut self, src: &[f32], t: usize, past: usize, w: usize) {
+        Self::write(&mut self.v, src, t, past, w);
+    }
+}
+
+/// `new[i] = old[origin[i]]`, moving each old buffer once and copying the
+/// first `used` values for every further use of the same origin.
+fn gather(old: &mut Vec<Vec<f32>>, origin: &[usize], used: usize) {
+    let mut taken: Vec<Option<Vec<f32>>> = old.drain(..).map(Some).collect();
+    let mut first_use = vec![usize::MAX; taken.len()];
+    for (i, &o) in origin.iter().enumerate() {
+        let buf = match taken[o].take() {
+            Some(b) => {
+                first_use[o] = i;
+                b
+            }
+            None => {
+                let src: &Vec<f32> = &old[first_use[o]];
+                let mut b = vec![0.0; src.len()];
+                b[..used].copy_from_slice(&src[..used]);
+                b
+            }
+        };
+        old.push(buf);
+    }
+}
+
+impl KvCache {
+    fn new(n_layers: usize, batch: usize, capacity: usize, width: usize) -> Self {
+        let seqs = vec![vec![0.0; capacity * width]; batch];
+        let layer = LayerCache { k: seqs.clone(), v: seqs };
+        KvCache { layers: vec![layer; n_layers], batch, capacity, width, len: 0 }
+    }
+
+    /// Cached positions.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True when nothing is cached.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Sequences held.
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    /// Keys and values of sequence `s` in layer `l`, first `len` positions.
+    fn seq(&self, l: usize, s: usize, len: usize) -> (&[f32], &[f32]) {
+        let lc = &self.layers[l];
+        (&lc.k[s][..len * self.width], &lc.v[s][..len * self.width])
+    }
+
+    /// Reorders sequences so that new sequence `i` is old sequence
+    /// `origin[i]` (beam search: which beam each continuation came from).
+    /// The batch size may change (a one-sequence prefix fanned out to K beams).
+    pub fn reorder(&mut self, origin: &[usize]) {
+        assert!(origin.iter().all(|&o| o < self.batch), "reorder: origin out of range");
+        if origin.len() == self.batch && origin.iter().enumerate().all(|(i, &o)| i == o) {
+            return;
+        }
+        let used = self.len * self.width;
+        for l in &mut self.layers {
+            gather(&mut l.k, origin, used);
+            gather(&mut l.v, origin, used);
+        }
+        self.batch = origin.len();
+    }
+}
+
+/// Where a model directory's files are, for error messages.
+pub fn config_path(dir: &Path) -> PathBuf {
+    dir.join("config.json")
+}
