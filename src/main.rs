@@ -11,6 +11,8 @@ use avblip_tokenizer::Tokenizer;
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
+mod plan;
+
 /// avblip: BLIP-2 / OPT inference on the CPU, token-exact with Hugging Face
 /// transformers.
 ///
@@ -44,6 +46,16 @@ enum Command {
     /// --json prints {"ids": [generated ids, prompt excluded, EOS included if produced],
     /// "text": decoded ids without special tokens}.
     Generate(GenerateArgs),
+    /// Plan every clip of a video: micro-step actions and the confirmation sentence (AVBLIP models).
+    ///
+    /// Example:
+    ///   avblip plan --actions-model A --confirm-model C --video V.safetensors --text V.json --context=-2,-1,0,+1,+2 --json
+    ///
+    /// --json prints JSON Lines, one object per clip: {"clip", "segment", "actions_text",
+    /// "actions": [{"action", "object", "preposition", "place", "known"}], "confirmation",
+    /// "warnings", "error"}. A clip that cannot be planned (bad features) gets an "error";
+    /// the others are still planned, and the exit code is then non-zero.
+    Plan(plan::PlanArgs),
 }
 
 #[derive(Args)]
@@ -61,11 +73,14 @@ struct TokenizeArgs {
 
 #[derive(Args)]
 struct GenerateArgs {
-    /// OPT model directory (save_pretrained layout).
+    /// Model directory (save_pretrained layout): an OPT model, or a BLIP-2 model with --features.
     #[arg(long, value_name = "DIR")]
     model: PathBuf,
+    /// BLIP-2 only: safetensors file with `image_embeds` [S, vision width] (the vision tower's output).
+    #[arg(long, value_name = "F.safetensors")]
+    features: Option<PathBuf>,
     /// Prompt text, tokenized with the model directory's tokenizer (BOS added as its config says).
-    #[arg(long, conflicts_with = "prompt_ids", required_unless_present = "prompt_ids")]
+    #[arg(long, conflicts_with = "prompt_ids")]
     prompt: Option<String>,
     /// Prompt as comma-separated token ids, used as given (e.g. 2,31414,232).
     #[arg(long, value_name = "IDS", value_delimiter = ',')]
@@ -109,6 +124,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Tokenize(a) => tokenize(&a),
         Command::Generate(a) => pool.install(|| generate_cmd(&a)),
+        Command::Plan(a) => pool.install(|| plan::run(&a)),
     }
 }
 
@@ -124,7 +140,7 @@ fn tokenize(a: &TokenizeArgs) -> Result<()> {
 }
 
 /// EOS ids: the flag, else generation_config.json, else config.json.
-fn eos_ids(dir: &Path, flag: &[u32], model: &OptModel) -> Result<Vec<u32>> {
+fn eos_ids(dir: &Path, flag: &[u32], from_config: &[u32]) -> Result<Vec<u32>> {
     if !flag.is_empty() {
         return Ok(flag.to_vec());
     }
@@ -136,10 +152,35 @@ fn eos_ids(dir: &Path, flag: &[u32], model: &OptModel) -> Result<Vec<u32>> {
             return Ok(ids);
         }
     }
-    Ok(model.config.eos_ids())
+    Ok(from_config.to_vec())
+}
+
+/// The `model_type` of a model directory's config.json.
+fn model_type(dir: &Path) -> Result<String> {
+    if !dir.is_dir() {
+        bail!("model directory {} does not exist", dir.display());
+    }
+    let path = dir.join("config.json");
+    if !path.is_file() {
+        bail!("{} has no config.json: not a save_pretrained model directory", dir.display());
+    }
+    let v: serde_json::Value = avblip_loader::read_json(&path)?;
+    Ok(v.get("model_type").and_then(|t| t.as_str()).unwrap_or("opt").to_string())
 }
 
 fn generate_cmd(a: &GenerateArgs) -> Result<()> {
+    match model_type(&a.model)?.as_str() {
+        "opt" => {}
+        "blip-2" => return blip2_generate(a),
+        "avblip" => bail!("{} is an AVBLIP model: use `avblip plan --model {0} --video V.safetensors`", a.model.display()),
+        other => bail!(
+            "{}: unsupported model_type \"{other}\" (supported: opt, blip-2; AVBLIP models run with `avblip plan`)",
+            a.model.join("config.json").display()
+        ),
+    }
+    if a.features.is_some() {
+        bail!("--features is for BLIP-2 models; {} is an OPT model", a.model.display());
+    }
     let (model, _ckpt) = OptModel::from_dir(&a.model).with_context(|| format!("loading model {}", a.model.display()))?;
     let tokenizer = match Tokenizer::from_dir(&a.model) {
         Ok(t) => Some(t),
@@ -151,14 +192,7 @@ fn generate_cmd(a: &GenerateArgs) -> Result<()> {
         (None, Some(ids)) => ids.clone(),
         (None, None) => bail!("give --prompt or --prompt-ids"),
     };
-    let cfg = GenerationConfig {
-        max_new_tokens: a.max_new_tokens,
-        min_new_tokens: a.min_new_tokens,
-        num_beams: a.num_beams,
-        length_penalty: a.length_penalty,
-        repetition_penalty: a.repetition_penalty,
-        eos_token_ids: eos_ids(&a.model, &a.eos_token_id, &model)?,
-    };
+    let cfg = gen_config(a, eos_ids(&a.model, &a.eos_token_id, &model.config.eos_ids())?);
     if ids.len() + cfg.max_new_tokens > model.max_positions() {
         bail!(
             "prompt of {} tokens + --max-new-tokens {} exceeds the model's {} positions (max_position_embeddings in {})",
@@ -170,14 +204,65 @@ fn generate_cmd(a: &GenerateArgs) -> Result<()> {
     }
     let prefix = Prefix::from_ids(&model, &ids)?;
     let out = generate(&model, &prefix, &cfg, false)?;
-    let text = tokenizer.as_ref().map(|t| t.decode(&out.ids, true));
-    if a.json {
-        println!("{}", json!({ "ids": out.ids, "text": text }));
+    print_generated(&out.ids, tokenizer.as_ref(), a.json);
+    Ok(())
+}
+
+fn gen_config(a: &GenerateArgs, eos_token_ids: Vec<u32>) -> GenerationConfig {
+    GenerationConfig {
+        max_new_tokens: a.max_new_tokens,
+        min_new_tokens: a.min_new_tokens,
+        num_beams: a.num_beams,
+        length_penalty: a.length_penalty,
+        repetition_penalty: a.repetition_penalty,
+        eos_token_ids,
+    }
+}
+
+fn print_generated(ids: &[u32], tokenizer: Option<&Tokenizer>, json: bool) {
+    let text = tokenizer.map(|t| t.decode(ids, true));
+    if json {
+        println!("{}", json!({ "ids": ids, "text": text }));
     } else {
         match text {
             Some(t) => println!("{t}"),
-            None => println!("{}", out.ids.iter().map(u32::to_string).collect::<Vec<_>>().join(" ")),
+            None => println!("{}", ids.iter().map(u32::to_string).collect::<Vec<_>>().join(" ")),
         }
     }
+}
+
+/// BLIP-2: Q-former over `image_embeds`, projection, then OPT with the prefix
+/// `[queries][BOS][prompt]`.
+fn blip2_generate(a: &GenerateArgs) -> Result<()> {
+    use avblip_model::blip2::Blip2Model;
+    let Some(fpath) = &a.features else {
+        bail!("{} is a BLIP-2 model: give --features F.safetensors with `image_embeds` [S, width]", a.model.display())
+    };
+    let model = Blip2Model::from_dir(&a.model).with_context(|| format!("loading BLIP-2 model {}", a.model.display()))?;
+    let tokenizer = Tokenizer::from_dir(&a.model).context("BLIP-2 needs the model directory's tokenizer")?;
+    let file = avblip_loader::SafetensorsFile::open(fpath)?;
+    let info = file.info("image_embeds").with_context(|| format!("{}: no tensor `image_embeds`", fpath.display()))?;
+    let w = model.encoder_width();
+    let s = match info.shape[..] {
+        [s, d] | [1, s, d] if d == w => s,
+        _ => bail!("{}: tensor `image_embeds` has shape {:?}, expected [S, {w}]", fpath.display(), info.shape),
+    };
+    let feats = file.f32("image_embeds").expect("present")?;
+    let mut prompt_ids = match (&a.prompt, &a.prompt_ids) {
+        (Some(p), _) => tokenizer.encode(p),
+        (None, Some(ids)) => ids.clone(),
+        (None, None) => Vec::new(),
+    };
+    let bos = model.opt.config.bos_token_id;
+    if prompt_ids.first() != Some(&bos) {
+        prompt_ids.insert(0, bos);
+    }
+    let (prefix, _) = model.prefix(feats.as_slice(), s, &prompt_ids)?;
+    let cfg = gen_config(a, eos_ids(&a.model, &a.eos_token_id, &model.opt.config.eos_ids())?);
+    if prefix.len + cfg.max_new_tokens > model.opt.max_positions() {
+        bail!("{} prefix positions + --max-new-tokens {} exceed the model's {} positions", prefix.len, cfg.max_new_tokens, model.opt.max_positions());
+    }
+    let out = generate(&model.opt, &prefix, &cfg, false)?;
+    print_generated(&out.ids, Some(&tokenizer), a.json);
     Ok(())
 }

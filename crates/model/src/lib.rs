@@ -5,11 +5,24 @@
 //!
 //! * [`opt`]: the OPT decoder (`OPTForCausalLM`) with a preallocated KV cache;
 //! * [`generate`]: greedy and beam search with HF `generate` semantics;
+//! * [`qformer`]: the BLIP-2 Q-former (`Blip2QFormerModel`);
+//! * [`fusion`]: the long-context fusion encoder;
+//! * [`avblip`]: the AVBLIP planner model (multimodal input, long context,
+//!   text conditioning), with [`features`] and [`context`] specs;
+//! * [`blip2`]: BLIP-2 checkpoints driven by precomputed vision features;
+//! * [`actions`]: parsing generated action sequences into micro-steps;
 //! * [`nn`]: Linear and LayerNorm.
 
+pub mod actions;
+pub mod avblip;
+pub mod blip2;
+pub mod context;
+pub mod features;
+pub mod fusion;
 pub mod generate;
 pub mod nn;
 pub mod opt;
+pub mod qformer;
 
 pub use generate::{GenerateOutput, GenerationConfig, Prefix};
 pub use opt::{KvCache, OptConfig, OptModel};

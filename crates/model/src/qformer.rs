@@ -1,0 +1,194 @@
+//! BLIP-2 Q-former, as Hugging Face `Blip2QFormerModel` on the query-only path
+//! (`transformers/models/blip_2/modeling_blip_2.py`; ARCH_SPEC §1.3–1.6).
+//!
+//! ```text
+//! X = LayerNorm(query_tokens)                       // no position embedding on queries
+//! for layer i:
+//!     X = LN(X + SelfAttn(X))                         // attention.{attention,output}
+//!     if i % cross_attention_frequency == 0:
+//!         X = LN(X + CrossAttn(X, E))                 // crossattention.*, K/V from the encoder
+//!     X = LN(X + W2·gelu(W1·X))                       // intermediate_query / output_query
+//! ```
+//! Post-LN (BERT style), eps from the config (1e-12), exact-erf GELU, scores
+//! scaled by `head_dim^-0.5`. Inputs are unpadded (one clip at a time), so the
+//! self and encoder masks are all ones and contribute nothing.
+
+use avblip_loader::{LoadError, VarBuilder};
+use avblip_tensor::attention::{attention, AttnDims, Mask};
+use avblip_tensor::ops;
+use serde::Deserialize;
+
+use crate::nn::{LayerNorm, Linear};
+
+/// `Blip2QFormerConfig` (HF names and defaults).
+#[derive(Clone, Debug, Deserialize)]
+pub struct QFormerConfig {
+    /// Width of the queries.
+    #[serde(default = "d_hidden")]
+    pub hidden_size: usize,
+    /// Layers.
+    #[serde(default = "d_layers")]
+    pub num_hidden_layers: usize,
+    /// Heads.
+    #[serde(default = "d_heads")]
+    pub num_attention_heads: usize,
+    /// FFN width.
+    #[serde(default = "d_inter")]
+    pub intermediate_size: usize,
+    /// `"gelu"` (erf) is what BLIP-2 uses.
+    #[serde(default = "d_act")]
+    pub hidden_act: String,
+    /// LayerNorm epsilon.
+    #[serde(default = "d_eps")]
+    pub layer_norm_eps: f64,
+    /// Cross-attention in layers `i % f == 0`.
+    #[serde(default = "d_freq")]
+    pub cross_attention_frequency: usize,
+    /// Width of the encoder features cross-attention reads.
+    #[serde(default = "d_enc")]
+    pub encoder_hidden_size: usize,
+}
+
+fn d_hidden() -> usize {
+    768
+}
+fn d_layers() -> usize {
+    12
+}
+fn d_heads() -> usize {
+    12
+}
+fn d_inter() -> usize {
+    3072
+}
+fn d_act() -> String {
+    "gelu".into()
+}
+fn d_eps() -> f64 {
+    1e-12
+}
+fn d_freq() -> usize {
+    2
+}
+fn d_enc() -> usize {
+    1408
+}
+
+impl QFormerConfig {
+    /// Checks what the forward pass relies on; `what` names the config in errors.
+    pub fn validate(&self, path: &std::path::Path, what: &str) -> Result<(), LoadError> {
+        let bad = |m: String| Err(LoadError::config(path, format!("{what}: {m}")));
+        if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
+            return bad(format!("hidden_size {} not divisible by num_attention_heads {}", self.hidden_size, self.num_attention_heads));
+        }
+        if self.hidden_act != "gelu" {
+            return bad(format!("hidden_act \"{}\" is not supported (BLIP-2 uses \"gelu\")", self.hidden_act));
+        }
+        if self.cross_attention_frequency == 0 {
+            return bad("cross_attention_frequency must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Multi-head attention + `output.dense` + residual LayerNorm (one
+/// `Blip2QFormerAttention`).
+#[derive(Debug)]
+struct AttnBlock {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    dense: Linear,
+    norm: LayerNorm,
+}
+
+impl AttnBlock {
+    fn load(vb: &VarBuilder<'_>, h: usize, kv_in: usize, eps: f32) -> Result<Self, LoadError> {
+        let a = vb.pp("attention");
+        let o = vb.pp("output");
+        Ok(AttnBlock {
+            query: Linear::load(&a.pp("query"), h, h, true)?,
+            key: Linear::load(&a.pp("key"), kv_in, h, true)?,
+            value: Linear::load(&a.pp("value"), kv_in, h, true)?,
+            dense: Linear::load(&o.pp("dense"), h, h, true)?,
+            norm: LayerNorm::load(&o.pp("LayerNorm"), h, eps, true)?,
+        })
+    }
+
+    /// `x = LN(x + dense(MHA(q = x, k = v = kv)))`; `kv` has `s` rows.
+    fn forward(&self, x: &mut [f32], lq: usize, kv: &[f32], s: usize, heads: usize) {
+        let h = self.query.n_out;
+        let q = self.query.forward(x, lq);
+        let k = self.key.forward(kv, s);
+        let v = self.value.forward(kv, s);
+        let mut ctx = vec![0.0; lq * h];
+        let dims = AttnDims { lq, lk: s, heads, head_dim: h / heads };
+        attention(&q, &k, &v, dims, ((h / heads) as f32).powf(-0.5), Mask::default(), &mut ctx);
+        let out = self.dense.forward(&ctx, lq);
+        ops::add_inplace(x, &out);
+        self.norm.forward(x);
+    }
+}
+
+#[derive(Debug)]
+struct QFormerLayer {
+    attention: AttnBlock,
+    crossattention: Option<AttnBlock>,
+    intermediate: Linear,
+    output: Linear,
+    output_norm: LayerNorm,
+}
+
+/// `Blip2QFormerModel` (query-only path).
+#[derive(Debug)]
+pub struct QFormer {
+    /// The configuration.
+    pub config: QFormerConfig,
+    layernorm: LayerNorm,
+    layers: Vec<QFormerLayer>,
+}
+
+impl QFormer {
+    /// Loads `{vb}.layernorm` and `{vb}.encoder.layer.{i}.*`.
+    pub fn load(config: QFormerConfig, vb: &VarBuilder<'_>) -> Result<Self, LoadError> {
+        let (h, f, eps) = (config.hidden_size, config.intermediate_size, config.layer_norm_eps as f32);
+        let mut layers = Vec::with_capacity(config.num_hidden_layers);
+        for i in 0..config.num_hidden_layers {
+            let l = vb.pp("encoder").pp("layer").pp(i);
+            let cross = i % config.cross_attention_frequency == 0;
+            layers.push(QFormerLayer {
+                attention: AttnBlock::load(&l.pp("attention"), h, h, eps)?,
+                crossattention: if cross {
+                    Some(AttnBlock::load(&l.pp("crossattention"), h, config.encoder_hidden_size, eps)?)
+                } else {
+                    None
+                },
+                intermediate: Linear::load(&l.pp("intermediate_query").pp("dense"), h, f, true)?,
+                output: Linear::load(&l.pp("output_query").pp("dense"), f, h, true)?,
+                output_norm: LayerNorm::load(&l.pp("output_query").pp("LayerNorm"), h, eps, true)?,
+            });
+        }
+        Ok(QFormer { layernorm: LayerNorm::load(&vb.pp("layernorm"), h, eps, true)?, layers, config })
+    }
+
+    /// `queries`: `[nq, hidden]`; `encoder`: `[s, encoder_hidden_size]`
+    /// (`s ≥ 1`). Returns `last_hidden_state` `[nq, hidden]`.
+    pub fn forward(&self, queries: &[f32], nq: usize, encoder: &[f32], s: usize) -> Vec<f32> {
+        let heads = self.config.num_attention_heads;
+        let mut x = queries[..nq * self.config.hidden_size].to_vec();
+        self.layernorm.forward(&mut x);
+        for layer in &self.layers {
+            let kv = x.clone();
+            layer.attention.forward(&mut x, nq, &kv, nq, heads);
+            if let Some(cross) = &layer.crossattention {
+                cross.forward(&mut x, nq, encoder, s, heads);
+            }
+            let mut hmid = layer.intermediate.forward(&x, nq);
+            ops::gelu(&mut hmid);
+            let out = layer.output.forward(&hmid, nq);
+            ops::add_inplace(&mut x, &out);
+            layer.output_norm.forward(&mut x);
+        }
+        x
+    }
+}

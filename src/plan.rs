@@ -1,0 +1,227 @@
+//! `avblip plan`: plan every clip of a video — the micro-step action sequence
+//! and the confirmation sentence the robot says before acting.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use avblip_model::actions::{parse_actions, Step};
+use avblip_model::avblip::{AvblipModel, Task, TextSource};
+use avblip_model::context::ContextSpec;
+use avblip_model::features::{Sidecar, VideoFeatures};
+use avblip_model::generate::{generate, GenerationConfig};
+use clap::Args;
+use serde::Serialize;
+
+#[derive(Args)]
+pub struct PlanArgs {
+    /// Model directory that generates action sequences.
+    #[arg(long, value_name = "DIR", requires = "confirm_model", conflicts_with = "model")]
+    pub actions_model: Option<PathBuf>,
+    /// Model directory that generates confirmation sentences.
+    #[arg(long, value_name = "DIR", requires = "actions_model")]
+    pub confirm_model: Option<PathBuf>,
+    /// One multitask model directory (task chosen by its task prompts) instead of the two above.
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
+    /// Feature file of the video (one safetensors file, tensors clip.{i}.video/image/audio/subtitle).
+    #[arg(long, value_name = "V.safetensors")]
+    pub video: Option<PathBuf>,
+    /// Sidecar JSON (YouCook2 annotation style) with per-clip subtitle/description text.
+    #[arg(long, value_name = "V.json")]
+    pub text: Option<PathBuf>,
+    /// Context spec as in the paper, e.g. 0, -1,0, *,0, -2,-1,0,+1,+2, *,0,* (default: what the model was trained with).
+    #[arg(long, value_name = "SPEC", allow_hyphen_values = true)]
+    pub context: Option<String>,
+    /// Text conditioning: none, subtitle, description or subtitle,description (default: the model's config).
+    #[arg(long, value_name = "SOURCES")]
+    pub text_sources: Option<String>,
+    /// Beams.
+    #[arg(long, default_value_t = 5, value_name = "K")]
+    pub num_beams: usize,
+    /// Tokens to generate at most, per output.
+    #[arg(long, default_value_t = 30, value_name = "N")]
+    pub max_new_tokens: usize,
+    /// JSON Lines: one object per clip.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One clip's plan, as printed with --json.
+#[derive(Serialize)]
+struct ClipPlan {
+    clip: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    segment: Option<[f64; 2]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    actions_text: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    actions: Option<Vec<Step>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    confirmation: Option<String>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    warnings: Vec<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<String>,
+}
+
+fn parse_sources(s: &str) -> Result<Vec<TextSource>> {
+    if s == "none" || s.is_empty() {
+        return Ok(Vec::new());
+    }
+    s.split(',')
+        .map(|t| match t.trim() {
+            "subtitle" => Ok(TextSource::Subtitle),
+            "description" => Ok(TextSource::Description),
+            other => bail!("--text-sources: unknown source `{other}` (use none, subtitle, description or subtitle,description)"),
+        })
+        .collect()
+}
+
+/// Generates one task's text for clip `c`.
+fn run_task(
+    model: &AvblipModel,
+    video: &VideoFeatures,
+    sidecar: Option<&Sidecar>,
+    c: usize,
+    spec: &ContextSpec,
+    sources: &[TextSource],
+    task: Task,
+    a: &PlanArgs,
+    warnings: &mut Vec<String>,
+) -> Result<String> {
+    let (prefix, _stages, w) = model.prefix(video, sidecar, c, spec, sources, task)?;
+    warnings.extend(w);
+    let mut eos = model.opt.config.eos_ids();
+    if eos.is_empty() {
+        eos = model.tokenizer.token_to_id("Ċ").into_iter().collect();
+    }
+    let cfg = GenerationConfig { max_new_tokens: a.max_new_tokens, num_beams: a.num_beams, eos_token_ids: eos, ..Default::default() };
+    let out = generate(&model.opt, &prefix, &cfg, false)?;
+    Ok(model.tokenizer.decode(&out.ids, true).trim().to_string())
+}
+
+pub fn run(a: &PlanArgs) -> Result<()> {
+    let Some(video_path) = &a.video else { bail!("give --video V.safetensors (the video's feature file)") };
+    let (actions_model, confirm_model) = match (&a.model, &a.actions_model, &a.confirm_model) {
+        (Some(m), None, None) => {
+            let m = AvblipModel::from_dir(m).with_context(|| format!("loading model {}", m.display()))?;
+            (m, None)
+        }
+        (None, Some(am), Some(cm)) => (
+            AvblipModel::from_dir(am).with_context(|| format!("loading actions model {}", am.display()))?,
+            Some(AvblipModel::from_dir(cm).with_context(|| format!("loading confirmation model {}", cm.display()))?),
+        ),
+        _ => bail!("give --actions-model A --confirm-model C, or --model M (a multitask model)"),
+    };
+    let confirm = confirm_model.as_ref().unwrap_or(&actions_model);
+    if !actions_model.supports(Task::Actions) {
+        bail!("the actions model was trained for `{}`", actions_model.config.task);
+    }
+    if !confirm.supports(Task::Confirmation) {
+        bail!("the confirmation model was trained for `{}`", confirm.config.task);
+    }
+    let sidecar = match &a.text {
+        Some(p) => Some(Sidecar::open(p)?),
+        None => None,
+    };
+    let video = VideoFeatures::open(video_path, &actions_model.config.modalities)?;
+    if let Some(cm) = &confirm_model
+        && cm.config.modalities != actions_model.config.modalities
+    {
+        bail!("the two models expect different feature widths ({:?} vs {:?})", actions_model.config.modalities, cm.config.modalities);
+    }
+    if let Some(s) = &sidecar
+        && !s.annotations.is_empty()
+        && s.annotations.len() != video.len()
+    {
+        eprintln!("warning: {} has {} annotations for {} clips", a.text.as_ref().expect("set").display(), s.annotations.len(), video.len());
+    }
+    let specs: Vec<ContextSpec> = [&actions_model, confirm]
+        .iter()
+        .map(|m| match &a.context {
+            Some(s) => ContextSpec::parse(s).map_err(anyhow::Error::from),
+            None => Ok(m.default_spec()),
+        })
+        .collect::<Result<_>>()?;
+    let sources: Vec<Vec<TextSource>> = [&actions_model, confirm]
+        .iter()
+        .map(|m| match &a.text_sources {
+            Some(s) => parse_sources(s),
+            None => Ok(m.config.text_conditioning.sources.clone()),
+        })
+        .collect::<Result<_>>()?;
+    let bar = if video.len() > 1 { indicatif::ProgressBar::new(video.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} planning clip {pos}/{len} {wide_bar} {elapsed}").expect("valid template"),
+    );
+    let mut failed = 0;
+    let stdout = std::io::stdout();
+    for c in 0..video.len() {
+        let mut plan = ClipPlan {
+            clip: c,
+            segment: sidecar.as_ref().and_then(|s| s.annotations.get(c)?.segment),
+            actions_text: None,
+            actions: None,
+            confirmation: None,
+            warnings: Vec::new(),
+            error: None,
+        };
+        let sc = sidecar.as_ref();
+        let result = run_task(&actions_model, &video, sc, c, &specs[0], &sources[0], Task::Actions, a, &mut plan.warnings)
+            .and_then(|acts| {
+                let conf = run_task(confirm, &video, sc, c, &specs[1], &sources[1], Task::Confirmation, a, &mut plan.warnings)?;
+                Ok((acts, conf))
+            });
+        match result {
+            Ok((acts, conf)) => {
+                plan.actions = Some(parse_actions(&acts));
+                plan.actions_text = Some(acts);
+                plan.confirmation = Some(conf);
+            }
+            Err(e) => {
+                failed += 1;
+                plan.error = Some(format!("{e:#}"));
+            }
+        }
+        bar.suspend(|| print_plan(&mut stdout.lock(), &plan, a.json)).context("writing the plan")?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if failed > 0 {
+        bail!("{failed} of {} clips could not be planned (see their \"error\")", video.len());
+    }
+    Ok(())
+}
+
+fn print_plan(out: &mut impl Write, p: &ClipPlan, json: bool) -> std::io::Result<()> {
+    if json {
+        writeln!(out, "{}", serde_json::to_string(p).expect("serializable"))?;
+    } else {
+        match p.segment {
+            Some([s, e]) => writeln!(out, "clip {} [{s:.1}–{e:.1} s]", p.clip)?,
+            None => writeln!(out, "clip {}", p.clip)?,
+        }
+        if let Some(err) = &p.error {
+            writeln!(out, "  error: {err}")?;
+        }
+        if let Some(steps) = &p.actions {
+            writeln!(out, "  actions: {}", p.actions_text.as_deref().unwrap_or(""))?;
+            for (i, s) in steps.iter().enumerate() {
+                let place = match (&s.preposition, &s.place) {
+                    (Some(pr), Some(pl)) => format!(" {pr} {pl}"),
+                    _ => String::new(),
+                };
+                let mark = if s.known { "" } else { "  (not one of the 12 primitives)" };
+                writeln!(out, "    {}. {} {}{place}{mark}", i + 1, s.action, s.object)?;
+            }
+        }
+        if let Some(c) = &p.confirmation {
+            writeln!(out, "  says: \"{c}\"")?;
+        }
+        for w in &p.warnings {
+            writeln!(out, "  warning: {w}")?;
+        }
+    }
+    out.flush()
+}
