@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 mod plan;
+mod score;
 
 /// avblip: BLIP-2 / OPT inference on the CPU, token-exact with Hugging Face
 /// transformers.
@@ -56,6 +57,17 @@ enum Command {
     /// "warnings", "error"}. A clip that cannot be planned (bad features) gets an "error";
     /// the others are still planned, and the exit code is then non-zero.
     Plan(plan::PlanArgs),
+    /// Score hypotheses against references as coco-caption does (PTB tokenization, BLEU-1..4 with
+    /// 'closest' brevity penalty, corpus METEOR 1.5 `-l en -norm`).
+    ///
+    /// R.json maps each id to a list of reference strings; H.json maps the same ids to one
+    /// hypothesis string. Ids missing from either side are an error that lists them.
+    ///
+    /// METEOR needs the resource file built from the pycocoevalcap 1.2 wheel (see --meteor-data);
+    /// build it with `bash weights-tools/meteor_data.sh`, or pass --no-meteor for BLEU only.
+    ///
+    /// Example: avblip score --refs refs.json --hyps hyps.json --json
+    Score(score::ScoreArgs),
 }
 
 #[derive(Args)]
@@ -125,6 +137,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Tokenize(a) => tokenize(&a),
         Command::Generate(a) => pool.install(|| generate_cmd(&a)),
         Command::Plan(a) => pool.install(|| plan::run(&a)),
+        Command::Score(a) => score::run(&a),
     }
 }
 

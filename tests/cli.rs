@@ -139,3 +139,23 @@ fn error_missing_tokenizer_directory() {
     let m = err(&["tokenize", "--tokenizer", "/no/such/tok", "--text", "x"]);
     assert!(m.contains("/no/such/tok"), "{m}");
 }
+
+#[test]
+fn score_reproduces_the_coco_caption_worked_example() {
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string("crates/eval/tests/fixtures/spec56.json").unwrap()).unwrap();
+    let d = tmpdir("score");
+    let (r, h) = (d.join("refs.json"), d.join("hyps.json"));
+    std::fs::write(&r, spec["refs"].to_string()).unwrap();
+    std::fs::write(&h, spec["hyps"].to_string()).unwrap();
+    let v = ok_json(&[
+        "score", "--refs", path(&r), "--hyps", path(&h), "--json", "--meteor-data", "crates/eval/tests/fixtures/meteor-en.subset.v1.gz",
+    ]);
+    assert_eq!(v["bleu"][1].as_f64().unwrap(), 0.5349097626152762);
+    assert!((v["meteor"].as_f64().unwrap() - 0.38182538731443644).abs() < 1e-12, "{v}");
+    assert!(v["segments"]["2"]["bleu2"].is_number());
+    // Missing ids are listed.
+    std::fs::write(&h, r#"{"1": "pick fish"}"#).unwrap();
+    let m = err(&["score", "--refs", path(&r), "--hyps", path(&h), "--no-meteor"]);
+    assert!(m.contains('2') && m.contains('3'), "{m}");
+}
