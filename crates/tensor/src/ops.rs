@@ -113,15 +113,44 @@ pub fn softmax_ref(x: &mut [f32], d: usize) {
     }
 }
 
+/// `e^x` in f32, branch-free so loops over slices vectorize: Cephes `expf`
+/// (range reduction by ln 2 in two parts, degree-6 polynomial, exponent bits),
+/// within 2 ulp of the true value on `[-87, 88]`; 0 below, `inf` above.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    let under = x < -87.336_55;
+    let x = x.clamp(-87.336_55, 88.376_26);
+    // Round x·log2(e) to the nearest integer with the 1.5·2^23 trick (vectorizes without SSE4.1).
+    let n = (x.mul_add(LOG2E, 12_582_912.0)) - 12_582_912.0;
+    let r = x - n * C1 - n * C2;
+    let z = r * r;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r
+        + 5.000_000_1e-1;
+    let y = p * z + r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    if under { 0.0 } else { y * scale }
+}
+
 /// In-place log-softmax over rows of width `d`: `x − max − ln Σ exp(x − max)`,
-/// the formula `torch.log_softmax` uses.
+/// the formula `torch.log_softmax` uses; the sum is accumulated in f64.
 pub fn log_softmax(x: &mut [f32], d: usize) {
     if d == 0 {
         return;
     }
     for r in x.chunks_exact_mut(d) {
         let max = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let sum: f64 = r.iter().map(|&v| ((v - max) as f64).exp()).sum();
+        let mut acc = [0.0f64; 8];
+        let chunks = r.chunks_exact(8);
+        let tail: f64 = chunks.remainder().iter().map(|&v| exp_f32(v - max) as f64).sum();
+        for c in chunks {
+            for l in 0..8 {
+                acc[l] += exp_f32(c[l] - max) as f64;
+            }
+        }
+        let sum = acc.iter().sum::<f64>() + tail;
         let lse = sum.ln() as f32;
         for v in r.iter_mut() {
             *v = *v - max - lse;

@@ -158,3 +158,19 @@ fn relu_keeps_nan() {
     assert_eq!(&x[..3], &[0.0, 0.0, 2.0]);
     assert!(x[3].is_nan());
 }
+
+#[test]
+fn exp_f32_is_within_2_ulp() {
+    let mut worst = 0.0f64;
+    let mut x = -87.0f32;
+    while x < 88.0 {
+        let want = (x as f64).exp();
+        let got = exp_f32(x) as f64;
+        worst = worst.max((got - want).abs() / want);
+        x += 0.001_37;
+    }
+    assert!(worst < 2.5e-7, "max relative error {worst:e}");
+    assert_eq!(exp_f32(-100.0), 0.0);
+    assert_eq!(exp_f32(0.0), 1.0);
+    assert!(exp_f32(f32::NEG_INFINITY) == 0.0);
+}
