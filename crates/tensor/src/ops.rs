@@ -124,7 +124,7 @@ pub fn exp_f32(x: f32) -> f32 {
     let under = x < -87.336_55;
     let x = x.clamp(-87.336_55, 88.376_26);
     // Round x·log2(e) to the nearest integer with the 1.5·2^23 trick (vectorizes without SSE4.1).
-    let n = (x.mul_add(LOG2E, 12_582_912.0)) - 12_582_912.0;
+    let n = (x * LOG2E + 12_582_912.0) - 12_582_912.0;
     let r = x - n * C1 - n * C2;
     let z = r * r;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r
