@@ -35,7 +35,6 @@ pub mod attention;
 pub mod matmul;
 pub mod ops;
 mod pool;
-#[cfg(not(avblip_no_quant))] // TEMP while the quant module is being written
 pub mod quant;
 mod storage;
 

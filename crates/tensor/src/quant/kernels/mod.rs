@@ -1,0 +1,304 @@
+//! Runtime ISA dispatch for the quantized kernels (after rten's `Kernel`
+//! selection).
+//!
+//! * [`Kernel`] values can only be made by [`Kernel::new`], which checks the
+//!   CPU: holding one is the proof that its instructions are supported. The
+//!   x86 variants carry an ISA token (`Avx2Isa`, `Avx512Isa`) whose only
+//!   constructor runs `is_x86_feature_detected!`.
+//! * [`selected_kernel`] picks one kernel at first use and keeps it in a
+//!   `OnceLock`: the best available (`avx512 → avx2 → scalar`), or the one
+//!   named by `AVBLIP_KERNEL=scalar|avx2|avx512`. A forced kernel that is
+//!   unknown or unsupported is an error ([`QuantError::BadKernel`]), never
+//!   a silent fallback and never an illegal instruction.
+//! * [`available_kernels`] lists every kernel this host can run, so tests
+//!   compare each one with the scalar twin.
+//!
+//! All `unsafe` lives in the `x86_64_*.rs` files; this file and
+//! `scalar.rs` are safe code.
+
+use std::sync::OnceLock;
+
+use crate::quant::format::{QuantError, QuantScheme, Rows};
+
+pub(crate) mod scalar;
+#[cfg(target_arch = "x86_64")]
+mod x86_64_avx2;
+#[cfg(target_arch = "x86_64")]
+mod x86_64_avx512;
+
+/// Environment variable that forces a kernel: `scalar`, `avx2` or `avx512`.
+pub const KERNEL_ENV: &str = "AVBLIP_KERNEL";
+
+/// The kernel families, fastest last.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum KernelKind {
+    /// Portable scalar reference (`generic-*-scalar`).
+    Scalar,
+    /// AVX2 + FMA + F16C (`x86_64-*-avx2`).
+    Avx2,
+    /// AVX-512 F/BW/VL (`x86_64-*-avx512`).
+    Avx512,
+}
+
+impl KernelKind {
+    /// All kinds, in order of preference (best first).
+    pub const PREFERENCE: [KernelKind; 3] =
+        [KernelKind::Avx512, KernelKind::Avx2, KernelKind::Scalar];
+
+    /// The `AVBLIP_KERNEL` spelling: `scalar`, `avx2`, `avx512`.
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelKind::Scalar => "scalar",
+            KernelKind::Avx2 => "avx2",
+            KernelKind::Avx512 => "avx512",
+        }
+    }
+
+    /// Parses [`KernelKind::name`].
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::PREFERENCE
+            .into_iter()
+            .find(|k| k.name().eq_ignore_ascii_case(s.trim()))
+    }
+}
+
+/// A kernel the host supports. See the module docs.
+#[derive(Clone, Copy, Debug)]
+pub struct Kernel {
+    inner: Inner,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Inner {
+    Scalar,
+    #[cfg(target_arch = "x86_64")]
+    Avx2(x86_64_avx2::Avx2Isa),
+    #[cfg(target_arch = "x86_64")]
+    Avx512(x86_64_avx512::Avx512Isa),
+}
+
+impl Kernel {
+    /// The kernel of this kind, if the CPU supports it.
+    pub fn new(kind: KernelKind) -> Option<Self> {
+        let inner = match kind {
+            KernelKind::Scalar => Some(Inner::Scalar),
+            #[cfg(target_arch = "x86_64")]
+            KernelKind::Avx2 => x86_64_avx2::Avx2Isa::new().map(Inner::Avx2),
+            #[cfg(target_arch = "x86_64")]
+            KernelKind::Avx512 => x86_64_avx512::Avx512Isa::new().map(Inner::Avx512),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => None,
+        };
+        inner.map(|inner| Kernel { inner })
+    }
+
+    /// The portable scalar kernel (always available).
+    pub fn scalar() -> Self {
+        Kernel {
+            inner: Inner::Scalar,
+        }
+    }
+
+    /// The best kernel this host supports.
+    pub fn best() -> Self {
+        KernelKind::PREFERENCE
+            .into_iter()
+            .find_map(Kernel::new)
+            .unwrap_or_else(Kernel::scalar)
+    }
+
+    /// Which family this is.
+    pub fn kind(&self) -> KernelKind {
+        match self.inner {
+            Inner::Scalar => KernelKind::Scalar,
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx2(_) => KernelKind::Avx2,
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx512(_) => KernelKind::Avx512,
+        }
+    }
+
+    /// rten-style `{arch}-{dtypes}-{variant}` name of the code path that
+    /// runs `scheme`, e.g. `x86_64-i8f32-avx512` or `generic-f16f32-scalar`.
+    pub fn name(&self, scheme: QuantScheme) -> &'static str {
+        const NAMES: [[&str; 5]; 3] = [
+            [
+                "generic-f32-scalar",
+                "generic-f16f32-scalar",
+                "generic-bf16f32-scalar",
+                "generic-i8f32-scalar",
+                "generic-i4f32-scalar",
+            ],
+            [
+                "x86_64-f32-avx2",
+                "x86_64-f16f32-avx2",
+                "x86_64-bf16f32-avx2",
+                "x86_64-i8f32-avx2",
+                "x86_64-i4f32-avx2",
+            ],
+            [
+                "x86_64-f32-avx512",
+                "x86_64-f16f32-avx512",
+                "x86_64-bf16f32-avx512",
+                "x86_64-i8f32-avx512",
+                "x86_64-i4f32-avx512",
+            ],
+        ];
+        let dtype = match scheme {
+            QuantScheme::F32 => 0,
+            QuantScheme::F16 => 1,
+            QuantScheme::BF16 => 2,
+            QuantScheme::Int8 { .. } => 3,
+            QuantScheme::Int4 { .. } => 4,
+        };
+        NAMES[self.kind() as usize][dtype]
+    }
+
+    /// `out[i][r] = dot(x[i*k..(i+1)*k], W[r])` for the rows in `w` (no
+    /// bias) and each activation row `i < out.len()`; all `out[i]` have the
+    /// same length, the number of weight rows used.
+    pub(crate) fn gemv(&self, x: &[f32], k: usize, w: Rows<'_>, out: &mut [&mut [f32]]) {
+        match self.inner {
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx512(isa) => x86_64_avx512::gemv(isa, x, k, w, out),
+            _ => {
+                for (i, o) in out.iter_mut().enumerate() {
+                    let xi = &x[i * k..(i + 1) * k];
+                    match self.inner {
+                        #[cfg(target_arch = "x86_64")]
+                        Inner::Avx2(isa) => x86_64_avx2::gemv(isa, xi, k, w, o),
+                        _ => {
+                            check_rows(k, w, o.len());
+                            scalar::gemv(xi, k, w, o)
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Dequantizes the rows in `w` into `dst` (`dst.len() / k` rows × `k`),
+    /// bit-identical across kernels.
+    pub(crate) fn dequant(&self, k: usize, w: Rows<'_>, dst: &mut [f32]) {
+        match self.inner {
+            Inner::Scalar => scalar::dequant(k, w, dst),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx2(isa) => x86_64_avx2::dequant(isa, k, w, dst),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx512(isa) => x86_64_avx512::dequant(isa, k, w, dst),
+        }
+    }
+}
+
+/// Asserts that `w` holds at least `n` rows of length `k` in its layout and
+/// that the layout rules hold. The SIMD kernels rely on this for every
+/// pointer they form.
+///
+/// # Panics
+/// If any slice is too short or a group rule is broken.
+pub(crate) fn check_rows(k: usize, w: Rows<'_>, n: usize) {
+    let ok = match w {
+        Rows::F32(d) => d.len() >= n * k,
+        Rows::F16(d) | Rows::BF16(d) => d.len() >= n * k,
+        Rows::I8(q, s) => q.len() >= n * k && s.len() >= n,
+        Rows::I8G(q, s, g) => {
+            g > 0 && g % 16 == 0 && k % g == 0 && q.len() >= n * k && s.len() >= n * (k / g)
+        }
+        Rows::I4(q, s) => k % 32 == 0 && q.len() >= n * k / 2 && s.len() >= n,
+        Rows::I4G(q, s, g) => {
+            g > 0 && g % 32 == 0 && k % g == 0 && q.len() >= n * k / 2 && s.len() >= n * (k / g)
+        }
+    };
+    assert!(ok, "quant kernel: weights do not hold {n} rows of k = {k}");
+}
+
+/// Every kernel this host can run, scalar first.
+pub fn available_kernels() -> Vec<KernelKind> {
+    let mut v: Vec<KernelKind> = KernelKind::PREFERENCE
+        .into_iter()
+        .filter(|&k| Kernel::new(k).is_some())
+        .collect();
+    v.reverse();
+    v
+}
+
+/// Picks the kernel named by `forced` (the `AVBLIP_KERNEL` value), or the
+/// best one if `None` or empty.
+pub fn choose_kernel(forced: Option<&str>) -> Result<Kernel, QuantError> {
+    match forced.map(str::trim).filter(|s| !s.is_empty()) {
+        None => Ok(Kernel::best()),
+        Some(s) => {
+            let kind = KernelKind::parse(s).ok_or_else(|| {
+                QuantError::BadKernel(
+                    s.to_string(),
+                    "unknown kernel; expected scalar, avx2 or avx512".into(),
+                )
+            })?;
+            Kernel::new(kind).ok_or_else(|| {
+                let avail: Vec<_> = available_kernels()
+                    .into_iter()
+                    .map(KernelKind::name)
+                    .collect();
+                QuantError::BadKernel(
+                    s.to_string(),
+                    format!(
+                        "not supported by this CPU (available: {})",
+                        avail.join(", ")
+                    ),
+                )
+            })
+        }
+    }
+}
+
+/// The process-wide kernel: chosen once, from `AVBLIP_KERNEL` or the CPU.
+///
+/// Call it at start-up to report a bad `AVBLIP_KERNEL` cleanly;
+/// [`crate::quant::matmul_q`] panics with the same message otherwise.
+pub fn selected_kernel() -> Result<Kernel, QuantError> {
+    static SELECTED: OnceLock<Result<Kernel, QuantError>> = OnceLock::new();
+    SELECTED
+        .get_or_init(|| choose_kernel(std::env::var(KERNEL_ENV).ok().as_deref()))
+        .clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn choose_kernel_env_values() {
+        assert_eq!(choose_kernel(None).unwrap().kind(), Kernel::best().kind());
+        assert_eq!(
+            choose_kernel(Some("")).unwrap().kind(),
+            Kernel::best().kind()
+        );
+        assert_eq!(
+            choose_kernel(Some("scalar")).unwrap().kind(),
+            KernelKind::Scalar
+        );
+        assert!(matches!(
+            choose_kernel(Some("neon9")),
+            Err(QuantError::BadKernel(..))
+        ));
+        for kind in KernelKind::PREFERENCE {
+            let r = choose_kernel(Some(kind.name()));
+            assert_eq!(r.is_ok(), available_kernels().contains(&kind), "{kind:?}");
+        }
+    }
+
+    #[test]
+    fn names() {
+        let k = Kernel::scalar();
+        assert_eq!(
+            k.name(QuantScheme::Int8 { group: 0 }),
+            "generic-i8f32-scalar"
+        );
+        if let Some(k) = Kernel::new(KernelKind::Avx512) {
+            assert_eq!(
+                k.name(QuantScheme::Int4 { group: 32 }),
+                "x86_64-i4f32-avx512"
+            );
+        }
+    }
+}

@@ -1,0 +1,512 @@
+//! AVX2 + FMA + F16C kernels (8 f32 lanes): `x86_64-*-avx2`.
+//!
+//! Same structure as the AVX-512 file: weights widened to f32 in registers,
+//! four rows per activation load, the same per-row operations for `R = 4`
+//! and `R = 1`. Tails (`k % 8`) go through a zero-padded stack buffer, as
+//! AVX2 has no byte-granular masked loads.
+//!
+//! Every function with `#[target_feature]` is reached only through
+//! [`Avx2Isa`], whose constructor checks those features.
+#![deny(unsafe_op_in_unsafe_fn)]
+#![warn(clippy::undocumented_unsafe_blocks)]
+
+use core::arch::x86_64::*;
+
+use crate::quant::format::Rows;
+
+/// Proof that the CPU supports AVX2, FMA and F16C.
+#[derive(Clone, Copy, Debug)]
+pub struct Avx2Isa {
+    _private: (),
+}
+
+impl Avx2Isa {
+    /// Detects the features at run time. The list must match the
+    /// `#[target_feature]` attributes below.
+    pub fn new() -> Option<Self> {
+        let ok = is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c");
+        ok.then_some(Avx2Isa { _private: () })
+    }
+}
+
+/// Rows per block: four weight streams share each activation load.
+const R: usize = 4;
+
+/// Loads 8 weights of one format as f32 lanes.
+trait Load8 {
+    type Elem: Copy + Default;
+    /// Weights `p[0..8]`.
+    ///
+    /// # Safety
+    /// `p..p+8` readable; AVX2, FMA and F16C present.
+    unsafe fn load(p: *const Self::Elem) -> __m256;
+}
+
+/// Copies `len < 8` elements into a zero-padded buffer.
+///
+/// # Safety
+/// `p..p+len` readable.
+#[inline]
+unsafe fn pad8<T: Copy + Default>(p: *const T, len: usize) -> [T; 8] {
+    let mut buf = [T::default(); 8];
+    // SAFETY: the caller guarantees `len` readable elements; len < 8.
+    unsafe { core::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), len) };
+    buf
+}
+
+struct F32s;
+struct F16s;
+struct BF16s;
+struct I8s;
+
+impl Load8 for F32s {
+    type Elem = f32;
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const f32) -> __m256 {
+        // SAFETY: the caller guarantees 8 readable f32.
+        unsafe { _mm256_loadu_ps(p) }
+    }
+}
+
+impl Load8 for F16s {
+    type Elem = u16;
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const u16) -> __m256 {
+        // SAFETY: the caller guarantees 8 readable u16 (16 bytes).
+        _mm256_cvtph_ps(unsafe { _mm_loadu_si128(p.cast()) })
+    }
+}
+
+impl Load8 for BF16s {
+    type Elem = u16;
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const u16) -> __m256 {
+        // SAFETY: the caller guarantees 8 readable u16 (16 bytes).
+        let v = unsafe { _mm_loadu_si128(p.cast()) };
+        // bf16 → f32 is a 16-bit left shift of the bit pattern.
+        _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(v)))
+    }
+}
+
+impl Load8 for I8s {
+    type Elem = i8;
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const i8) -> __m256 {
+        // SAFETY: the caller guarantees 8 readable bytes.
+        let v = unsafe { _mm_loadl_epi64(p.cast()) };
+        _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(v))
+    }
+}
+
+/// Horizontal sum of 8 lanes (fixed order).
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+fn hsum(v: __m256) -> f32 {
+    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_add_ss(s, _mm_movehdup_ps(s));
+    _mm_cvtss_f32(s)
+}
+
+/// One f16 scale, broadcast to 8 lanes.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+fn splat_f16(bits: u16) -> __m256 {
+    _mm256_cvtph_ps(_mm_set1_epi16(bits as i16))
+}
+
+/// Unpacks one int4 block: 16 bytes → weights 0..8, 8..16, 16..24, 24..32.
+///
+/// # Safety
+/// `p..p+16` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn load_i4_block(p: *const u8) -> [__m256; 4] {
+    // SAFETY: the caller guarantees 16 readable bytes.
+    let v = unsafe { _mm_loadu_si128(p.cast()) };
+    let b0 = _mm256_cvtepu8_epi32(v); // bytes 0..8
+    let b1 = _mm256_cvtepu8_epi32(_mm_srli_si128::<8>(v)); // bytes 8..16
+    let (m, eight) = (_mm256_set1_epi32(0xF), _mm256_set1_epi32(8));
+    let f = |b: __m256i| _mm256_cvtepi32_ps(_mm256_sub_epi32(b, eight));
+    [
+        f(_mm256_and_si256(b0, m)),
+        f(_mm256_and_si256(b1, m)),
+        f(_mm256_srli_epi32::<4>(b0)),
+        f(_mm256_srli_epi32::<4>(b1)),
+    ]
+}
+
+/// `Σ_j w[r][j] · x[j]` for `RR` consecutive rows of stride `k`.
+///
+/// # Safety
+/// `x..x+k` and `w..w+RR*k` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows<L: Load8, const RR: usize>(
+    x: *const f32,
+    k: usize,
+    w: *const L::Elem,
+) -> [f32; RR] {
+    let mut a0 = [_mm256_setzero_ps(); RR];
+    let mut a1 = [_mm256_setzero_ps(); RR];
+    let mut j = 0;
+    // SAFETY (all loads below): `j + 16 <= k`, `j + 8 <= k`, or the tail of
+    // `k - j < 8` elements copied through `pad8`.
+    while j + 16 <= k {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let (x0, x1) = unsafe { (_mm256_loadu_ps(x.add(j)), _mm256_loadu_ps(x.add(j + 8))) };
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let p = unsafe { w.add(r * k + j) };
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            a0[r] = _mm256_fmadd_ps(unsafe { L::load(p) }, x0, a0[r]);
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            a1[r] = _mm256_fmadd_ps(unsafe { L::load(p.add(8)) }, x1, a1[r]);
+        }
+        j += 16;
+    }
+    if j + 8 <= k {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let x0 = unsafe { _mm256_loadu_ps(x.add(j)) };
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            a0[r] = _mm256_fmadd_ps(unsafe { L::load(w.add(r * k + j)) }, x0, a0[r]);
+        }
+        j += 8;
+    }
+    if j < k {
+        let len = k - j;
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let xb = unsafe { pad8(x.add(j), len) };
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let xt = unsafe { _mm256_loadu_ps(xb.as_ptr()) };
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let wb = unsafe { pad8(w.add(r * k + j), len) };
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            a1[r] = _mm256_fmadd_ps(unsafe { L::load(wb.as_ptr()) }, xt, a1[r]);
+        }
+    }
+    let mut out = [0.0; RR];
+    for r in 0..RR {
+        out[r] = hsum(_mm256_add_ps(a0[r], a1[r]));
+    }
+    out
+}
+
+/// Group-wise int8, `g % 16 == 0`.
+///
+/// # Safety
+/// `x..x+k`, `w..w+RR*k`, `s..s+RR*(k/g)` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_i8g<const RR: usize>(
+    x: *const f32,
+    k: usize,
+    g: usize,
+    w: *const i8,
+    s: *const u16,
+) -> [f32; RR] {
+    let ng = k / g;
+    let mut tot = [_mm256_setzero_ps(); RR];
+    for gi in 0..ng {
+        let mut a0 = [_mm256_setzero_ps(); RR];
+        let mut a1 = [_mm256_setzero_ps(); RR];
+        let mut j = gi * g;
+        while j < (gi + 1) * g {
+            // SAFETY: j + 16 <= (gi + 1) * g <= k.
+            let (x0, x1) = unsafe { (_mm256_loadu_ps(x.add(j)), _mm256_loadu_ps(x.add(j + 8))) };
+            for r in 0..RR {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                let p = unsafe { w.add(r * k + j) };
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                a0[r] = _mm256_fmadd_ps(unsafe { I8s::load(p) }, x0, a0[r]);
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                a1[r] = _mm256_fmadd_ps(unsafe { I8s::load(p.add(8)) }, x1, a1[r]);
+            }
+            j += 16;
+        }
+        for r in 0..RR {
+            // SAFETY: r * ng + gi < RR * ng.
+            let sv = splat_f16(unsafe { *s.add(r * ng + gi) });
+            tot[r] = _mm256_fmadd_ps(_mm256_add_ps(a0[r], a1[r]), sv, tot[r]);
+        }
+    }
+    let mut out = [0.0; RR];
+    for r in 0..RR {
+        out[r] = hsum(tot[r]);
+    }
+    out
+}
+
+/// Int4 over blocks `b0..b1` of `RR` rows (unscaled partial sums, 2 accumulators).
+///
+/// # Safety
+/// Blocks `b0..b1` inside `x` (`32·b1 <= k`) and inside each row of
+/// `w` (stride `k/2` bytes); features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn i4_blocks<const RR: usize>(
+    x: *const f32,
+    k: usize,
+    w: *const u8,
+    b0: usize,
+    b1: usize,
+) -> [__m256; RR] {
+    let mut a0 = [_mm256_setzero_ps(); RR];
+    let mut a1 = [_mm256_setzero_ps(); RR];
+    for b in b0..b1 {
+        // SAFETY: as the caller guarantees for block b.
+        let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x.add(32 * b + o))) };
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let q = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b)) };
+            a0[r] = _mm256_fmadd_ps(q[0], xv[0], a0[r]);
+            a1[r] = _mm256_fmadd_ps(q[1], xv[1], a1[r]);
+            a0[r] = _mm256_fmadd_ps(q[2], xv[2], a0[r]);
+            a1[r] = _mm256_fmadd_ps(q[3], xv[3], a1[r]);
+        }
+    }
+    let mut out = [_mm256_setzero_ps(); RR];
+    for r in 0..RR {
+        out[r] = _mm256_add_ps(a0[r], a1[r]);
+    }
+    out
+}
+
+/// `out[r] = W[r] · x` for every row in `w` (`out.len()` rows).
+///
+/// # Panics
+/// If a slice is shorter than `out.len()` rows of length `k` require.
+pub(super) fn gemv(_isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [f32]) {
+    let n = out.len();
+    assert!(x.len() >= k, "gemv: x has {} values, k = {k}", x.len());
+    super::check_rows(k, w, n);
+    let xp = x.as_ptr();
+    // SAFETY (every call below): `_isa` proves the target features and
+    // `check_rows` bounds every slice to `n` rows of the layout.
+    let mut r0 = 0;
+    while r0 < n {
+        let rr = if r0 + R <= n { R } else { 1 };
+        let mut v = [0.0f32; R];
+        macro_rules! run {
+            ($f:ident $(::<$t:ty>)? ($($a:expr),* $(,)?)) => {
+                if rr == R {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    v = unsafe { $f::<$($t,)? R>($($a),*) };
+                } else {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    v[0] = unsafe { $f::<$($t,)? 1>($($a),*) }[0];
+                }
+            };
+        }
+        match w {
+            Rows::F32(d) => run!(dot_rows::<F32s>(xp, k, d.as_ptr().add(r0 * k))),
+            Rows::F16(d) => run!(dot_rows::<F16s>(xp, k, d.as_ptr().add(r0 * k))),
+            Rows::BF16(d) => run!(dot_rows::<BF16s>(xp, k, d.as_ptr().add(r0 * k))),
+            Rows::I8(q, s) => {
+                run!(dot_rows::<I8s>(xp, k, q.as_ptr().add(r0 * k)));
+                for i in 0..rr {
+                    v[i] *= s[r0 + i];
+                }
+            }
+            Rows::I8G(q, s, g) => {
+                run!(dot_rows_i8g(
+                    xp,
+                    k,
+                    g,
+                    q.as_ptr().add(r0 * k),
+                    s.as_ptr().add(r0 * (k / g))
+                ))
+            }
+            Rows::I4(q, s) => {
+                let p = q.as_ptr().wrapping_add(r0 * k / 2);
+                if rr == R {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    let a = unsafe { i4_blocks::<R>(xp, k, p, 0, k / 32) };
+                    for i in 0..R {
+                        v[i] = hsum_safe(_isa, a[i]) * s[r0 + i];
+                    }
+                } else {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    let a = unsafe { i4_blocks::<1>(xp, k, p, 0, k / 32) };
+                    v[0] = hsum_safe(_isa, a[0]) * s[r0];
+                }
+            }
+            Rows::I4G(q, s, g) => {
+                let p = q.as_ptr().wrapping_add(r0 * k / 2);
+                let ng = k / g;
+                let mut tot = [0.0f32; R];
+                // Per group: vector partial sums, then the f16 scale. Done
+                // through `i4_group` to keep the lanes-then-scale order of
+                // the AVX-512 kernel.
+                if rr == R {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    let t = unsafe { i4_group_rows::<R>(xp, k, g, p, s.as_ptr().add(r0 * ng)) };
+                    tot.copy_from_slice(&t);
+                } else {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    tot[0] = unsafe { i4_group_rows::<1>(xp, k, g, p, s.as_ptr().add(r0 * ng)) }[0];
+                }
+                v = tot;
+            }
+        }
+        out[r0..r0 + rr].copy_from_slice(&v[..rr]);
+        r0 += rr;
+    }
+}
+
+/// [`hsum`] from safe code.
+fn hsum_safe(_isa: Avx2Isa, v: __m256) -> f32 {
+    // SAFETY: `_isa` proves AVX2.
+    unsafe { hsum(v) }
+}
+
+/// Group-wise int4 for `RR` rows: `Σ_g s[r][g] · (lanes of group g)`.
+///
+/// # Safety
+/// `x..x+k`, `w..w+RR*k/2`, `s..s+RR*(k/g)` readable; `g % 32 == 0`;
+/// features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn i4_group_rows<const RR: usize>(
+    x: *const f32,
+    k: usize,
+    g: usize,
+    w: *const u8,
+    s: *const u16,
+) -> [f32; RR] {
+    let ng = k / g;
+    let mut tot = [_mm256_setzero_ps(); RR];
+    for gi in 0..ng {
+        // SAFETY: blocks of group gi lie inside x and every row.
+        let a = unsafe { i4_blocks::<RR>(x, k, w, gi * g / 32, (gi + 1) * g / 32) };
+        for r in 0..RR {
+            // SAFETY: r * ng + gi < RR * ng.
+            let sv = splat_f16(unsafe { *s.add(r * ng + gi) });
+            tot[r] = _mm256_fmadd_ps(a[r], sv, tot[r]);
+        }
+    }
+    let mut out = [0.0; RR];
+    for r in 0..RR {
+        out[r] = hsum(tot[r]);
+    }
+    out
+}
+
+/// `dst[0..len] = L(w[0..len]) · scale` (`scale = None`: no multiply).
+///
+/// # Safety
+/// `w..w+len` readable, `dst..dst+len` writable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn dequant_run<L: Load8>(
+    w: *const L::Elem,
+    len: usize,
+    scale: Option<__m256>,
+    dst: *mut f32,
+) {
+    let mut j = 0;
+    let mul = |v| {
+        if let Some(s) = scale {
+            _mm256_mul_ps(v, s)
+        } else {
+            v
+        }
+    };
+    // SAFETY (loads and stores): j + 8 <= len, or the padded tail.
+    while j + 8 <= len {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let v = mul(unsafe { L::load(w.add(j)) });
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        unsafe { _mm256_storeu_ps(dst.add(j), v) };
+        j += 8;
+    }
+    if j < len {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let wb = unsafe { pad8(w.add(j), len - j) };
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let v = mul(unsafe { L::load(wb.as_ptr()) });
+        let mut out = [0.0f32; 8];
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), v) };
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        unsafe { core::ptr::copy_nonoverlapping(out.as_ptr(), dst.add(j), len - j) };
+    }
+}
+
+/// Dequantizes rows, bit-identical to the scalar twin.
+///
+/// # Safety
+/// `check_rows(k, w, dst.len() / k)` passed; `k > 0`; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn dequant_impl(k: usize, w: Rows<'_>, dst: &mut [f32]) {
+    let n = dst.len() / k;
+    for r in 0..n {
+        let d = dst[r * k..(r + 1) * k].as_mut_ptr();
+        // SAFETY (every arm): `check_rows` gave each row `r < n` its `k`
+        // weights (k/2 bytes for int4) and scales; `d` has `k` slots.
+        match w {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::F32(v) => unsafe { dequant_run::<F32s>(v.as_ptr().add(r * k), k, None, d) },
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::F16(v) => unsafe { dequant_run::<F16s>(v.as_ptr().add(r * k), k, None, d) },
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::BF16(v) => unsafe { dequant_run::<BF16s>(v.as_ptr().add(r * k), k, None, d) },
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::I8(q, s) => unsafe {
+                dequant_run::<I8s>(q.as_ptr().add(r * k), k, Some(_mm256_set1_ps(s[r])), d)
+            },
+            Rows::I8G(q, s, g) => {
+                for gi in 0..k / g {
+                    let sv = splat_f16(s[r * (k / g) + gi]);
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    unsafe {
+                        dequant_run::<I8s>(
+                            q.as_ptr().add(r * k + gi * g),
+                            g,
+                            Some(sv),
+                            d.add(gi * g),
+                        )
+                    }
+                }
+            }
+            Rows::I4(q, _) | Rows::I4G(q, _, _) => {
+                for b in 0..k / 32 {
+                    let sv = match w {
+                        Rows::I4G(_, s, g) => splat_f16(s[r * (k / g) + 32 * b / g]),
+                        Rows::I4(_, s) => _mm256_set1_ps(s[r]),
+                        _ => unreachable!(),
+                    };
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    unsafe {
+                        let q4 = load_i4_block(q.as_ptr().add(r * k / 2 + 16 * b));
+                        for (i, v) in q4.into_iter().enumerate() {
+                            _mm256_storeu_ps(d.add(32 * b + 8 * i), _mm256_mul_ps(v, sv));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Dequantizes `dst.len() / k` rows of `w` into `dst`.
+///
+/// # Panics
+/// If `w` holds fewer rows than `dst` asks for.
+pub(super) fn dequant(_isa: Avx2Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
+    if k == 0 {
+        return;
+    }
+    assert!(dst.len() % k == 0);
+    super::check_rows(k, w, dst.len() / k);
+    // SAFETY: `_isa` proves the target features; `check_rows` passed.
+    unsafe { dequant_impl(k, w, dst) }
+}

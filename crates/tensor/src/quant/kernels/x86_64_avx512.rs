@@ -1,0 +1,743 @@
+//! AVX-512 kernels (16 f32 lanes): `x86_64-*-avx512`.
+//!
+//! Weights are widened to f32 in registers and multiplied with f32
+//! activations by FMA (weight-only quantization: OPT's activation outliers
+//! rule out int8 activations, so VNNI's int8·int8 dot products do not apply).
+//! Decode is memory-bound; these loops only have to keep up with DRAM.
+//!
+//! * Four rows share each activation load (`R = 4`, then `R = 1` for the
+//!   remainder), and two activation rows share each widened weight vector
+//!   (`MX = 2`, then 1: beam search / small prefill). Each (row, activation
+//!   row) sees the same operations whatever the blocking, so results do not
+//!   depend on block boundaries, thread count or batch size up to
+//!   `GEMV_MAX_M`.
+//! * Short rows (< 4 KB: int8/int4 at `k = 2560`) get a software prefetch of
+//!   the block two ahead: four short interleaved streams defeat the L2
+//!   streamer (measured: int4 decode from DRAM 10 → 18 GB/s per CPU-second).
+//! * Tails (`k % 16`) use masked loads, which do not touch masked-off lanes.
+//! * int4 is unpacked with `vpermps` through a 16-entry table (`q + 8 → q`),
+//!   which reads the low 4 bits of each lane: no mask, no subtract.
+//!
+//! Every function with `#[target_feature]` is reached only through
+//! [`Avx512Isa`], whose constructor checks those features.
+//!
+//! The AVX-512 intrinsics are stable since Rust 1.89: this file (and so
+//! the crate) needs rustc >= 1.89 even though the workspace still
+//! declares `rust-version = "1.85"`.
+#![allow(clippy::incompatible_msrv)] // see the paragraph above
+#![deny(unsafe_op_in_unsafe_fn)]
+#![warn(clippy::undocumented_unsafe_blocks)]
+
+use core::arch::x86_64::*;
+
+use std::cell::RefCell;
+
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+
+use crate::quant::format::Rows;
+
+/// Proof that the CPU supports AVX-512 F/BW/VL, AVX2, FMA and F16C.
+#[derive(Clone, Copy, Debug)]
+pub struct Avx512Isa {
+    _private: (),
+}
+
+impl Avx512Isa {
+    /// Detects the features at run time. The list must match `FEATURES`
+    /// in the `#[target_feature]` attributes below.
+    pub fn new() -> Option<Self> {
+        let ok = is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512vl")
+            && is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c");
+        ok.then_some(Avx512Isa { _private: () })
+    }
+}
+
+/// Rows per block: four weight streams share each activation load.
+const R: usize = 4;
+
+/// Loads 16 weights of one format as f32 lanes.
+trait Load16 {
+    type Elem;
+    /// Weights `p[0..16]`.
+    ///
+    /// # Safety
+    /// `p..p+16` readable; the AVX-512 features of [`Avx512Isa`] present.
+    unsafe fn load(p: *const Self::Elem) -> __m512;
+    /// Weights `p[0..len]`, zeros above (`len < 16`).
+    ///
+    /// # Safety
+    /// `p..p+len` readable; the AVX-512 features present.
+    unsafe fn load_tail(p: *const Self::Elem, len: usize) -> __m512;
+}
+
+/// Mask of the first `len` lanes.
+fn tail_mask(len: usize) -> __mmask16 {
+    debug_assert!(len < 16);
+    ((1u32 << len) - 1) as __mmask16
+}
+
+struct F32s;
+struct F16s;
+struct BF16s;
+struct I8s;
+
+impl Load16 for F32s {
+    type Elem = f32;
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const f32) -> __m512 {
+        // SAFETY: the caller guarantees 16 readable f32.
+        unsafe { _mm512_loadu_ps(p) }
+    }
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load_tail(p: *const f32, len: usize) -> __m512 {
+        // SAFETY: only the first `len` lanes, which are readable, are accessed.
+        unsafe { _mm512_maskz_loadu_ps(tail_mask(len), p) }
+    }
+}
+
+impl Load16 for F16s {
+    type Elem = u16;
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const u16) -> __m512 {
+        // SAFETY: the caller guarantees 16 readable u16 (32 bytes).
+        _mm512_cvtph_ps(unsafe { _mm256_loadu_si256(p.cast()) })
+    }
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load_tail(p: *const u16, len: usize) -> __m512 {
+        // SAFETY: only the first `len` lanes, which are readable, are accessed.
+        _mm512_cvtph_ps(unsafe { _mm256_maskz_loadu_epi16(tail_mask(len), p.cast()) })
+    }
+}
+
+/// bf16 → f32 is a 16-bit left shift of the bit pattern.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+fn bf16_to_f32(v: __m256i) -> __m512 {
+    _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(v)))
+}
+
+impl Load16 for BF16s {
+    type Elem = u16;
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const u16) -> __m512 {
+        // SAFETY: the caller guarantees 16 readable u16 (32 bytes).
+        bf16_to_f32(unsafe { _mm256_loadu_si256(p.cast()) })
+    }
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load_tail(p: *const u16, len: usize) -> __m512 {
+        // SAFETY: only the first `len` lanes, which are readable, are accessed.
+        bf16_to_f32(unsafe { _mm256_maskz_loadu_epi16(tail_mask(len), p.cast()) })
+    }
+}
+
+impl Load16 for I8s {
+    type Elem = i8;
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load(p: *const i8) -> __m512 {
+        // SAFETY: the caller guarantees 16 readable bytes.
+        _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(unsafe { _mm_loadu_si128(p.cast()) }))
+    }
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load_tail(p: *const i8, len: usize) -> __m512 {
+        // SAFETY: only the first `len` lanes, which are readable, are accessed.
+        _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(unsafe {
+            _mm_maskz_loadu_epi8(tail_mask(len), p)
+        }))
+    }
+}
+
+/// One f16 scale, broadcast to 16 lanes.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+fn splat_f16(bits: u16) -> __m512 {
+    _mm512_cvtph_ps(_mm256_set1_epi16(bits as i16))
+}
+
+/// Unpacks one int4 block (16 bytes → weights 0..16 and 16..32 as f32).
+///
+/// # Safety
+/// `p..p+16` readable; the AVX-512 features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn load_i4_block(p: *const u8, lut: __m512) -> (__m512, __m512) {
+    // SAFETY: the caller guarantees 16 readable bytes.
+    let b = _mm512_cvtepu8_epi32(unsafe { _mm_loadu_si128(p.cast()) });
+    // vpermps indexes with the low 4 bits of each lane: the low nibble, and
+    // after a shift by 4 the high nibble. `lut[u] = u - 8`.
+    let lo = _mm512_permutexvar_ps(b, lut);
+    let hi = _mm512_permutexvar_ps(_mm512_srli_epi32::<4>(b), lut);
+    (lo, hi)
+}
+
+/// How many row blocks ahead the software prefetch runs.
+const PF_BLOCKS: usize = 2;
+/// Rows at least this long (bytes) stream well without software prefetch.
+const PF_MAX_ROW_BYTES: usize = 4096;
+
+/// Software prefetch of `bytes` bytes at `p` into L2, one line at a time.
+///
+/// The hardware streamer ramps up too slowly on the short per-row streams
+/// of a 4-row block (1–10 KB each), so each kernel prefetches the *next*
+/// block linearly while it works on the current one.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+fn prefetch(p: *const u8, bytes: usize) {
+    let mut o = 0;
+    while o < bytes {
+        // A prefetch is a hint: it never faults and has no observable
+        // effect, so any address (even past the end) is fine.
+        _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(o).cast());
+        o += 64;
+    }
+}
+
+/// `lut[u] = u - 8` for u in 0..16.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+fn i4_lut() -> __m512 {
+    _mm512_setr_ps(
+        -8.0, -7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0,
+    )
+}
+
+/// `Σ_j w[r][j] · x_i[j]` for `RR` consecutive rows of stride `k` and `MX`
+/// activation rows: each weight vector is widened once and used `MX` times.
+/// Returns `[i][r]`.
+///
+/// # Safety
+/// Each `x[i]..x[i]+k` and `w..w+RR*k` readable; the AVX-512 features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows<L: Load16, const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const L::Elem,
+) -> [[f32; RR]; MX] {
+    let mut a0 = [[_mm512_setzero_ps(); RR]; MX];
+    let mut a1 = [[_mm512_setzero_ps(); RR]; MX];
+    let esize = size_of::<L::Elem>();
+    let next = w.cast::<u8>().wrapping_add(PF_BLOCKS * RR * k * esize);
+    let mut j = 0;
+    // SAFETY (all loads below): `j + 32 <= k`, `j + 16 <= k` or the tail
+    // length `k - j` keeps every access inside row r's `k` elements and x's.
+    while j + 32 <= k {
+        let mut xv = [[_mm512_setzero_ps(); 2]; MX];
+        for i in 0..MX {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            xv[i] = unsafe {
+                [
+                    _mm512_loadu_ps(x[i].add(j)),
+                    _mm512_loadu_ps(x[i].add(j + 16)),
+                ]
+            };
+        }
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let p = unsafe { w.add(r * k + j) };
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let (w0, w1) = unsafe { (L::load(p), L::load(p.add(16))) };
+            for i in 0..MX {
+                a0[i][r] = _mm512_fmadd_ps(w0, xv[i][0], a0[i][r]);
+                a1[i][r] = _mm512_fmadd_ps(w1, xv[i][1], a1[i][r]);
+            }
+        }
+        if k * esize < PF_MAX_ROW_BYTES {
+            prefetch(next.wrapping_add(j * RR * esize), RR * 32 * esize);
+        }
+        j += 32;
+    }
+    if j + 16 <= k {
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let w0 = unsafe { L::load(w.add(r * k + j)) };
+            for i in 0..MX {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                a0[i][r] = _mm512_fmadd_ps(w0, unsafe { _mm512_loadu_ps(x[i].add(j)) }, a0[i][r]);
+            }
+        }
+        j += 16;
+    }
+    if j < k {
+        let len = k - j;
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let wt = unsafe { L::load_tail(w.add(r * k + j), len) };
+            for i in 0..MX {
+                a1[i][r] =
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    _mm512_fmadd_ps(wt, unsafe { F32s::load_tail(x[i].add(j), len) }, a1[i][r]);
+            }
+        }
+    }
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = _mm512_reduce_add_ps(_mm512_add_ps(a0[i][r], a1[i][r]));
+        }
+    }
+    out
+}
+
+/// Group-wise int8: `Σ_g s[r][g] · Σ_{j in g} q[r][j] x_i[j]`, `g % 16 == 0`.
+///
+/// # Safety
+/// Each `x[i]..x[i]+k`, `w..w+RR*k` and `s..s+RR*(k/g)` (scales as f32)
+/// readable; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_i8g<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    g: usize,
+    w: *const i8,
+    s: *const f32,
+) -> [[f32; RR]; MX] {
+    let ng = k / g;
+    let next = w.cast::<u8>().wrapping_add(PF_BLOCKS * RR * k);
+    let mut tot = [[_mm512_setzero_ps(); RR]; MX];
+    for gi in 0..ng {
+        let mut acc = [[_mm512_setzero_ps(); RR]; MX];
+        let mut j = gi * g;
+        while j < (gi + 1) * g {
+            for r in 0..RR {
+                // SAFETY: j + 16 <= (gi + 1) * g <= k: inside row r and x[i].
+                let wv = unsafe { I8s::load(w.add(r * k + j)) };
+                for i in 0..MX {
+                    acc[i][r] =
+                        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                        _mm512_fmadd_ps(wv, unsafe { _mm512_loadu_ps(x[i].add(j)) }, acc[i][r]);
+                }
+            }
+            if k < PF_MAX_ROW_BYTES {
+                prefetch(next.wrapping_add(j * RR), RR * 16);
+            }
+            j += 16;
+        }
+        for r in 0..RR {
+            // SAFETY: r * ng + gi < RR * ng.
+            let sv = _mm512_set1_ps(unsafe { *s.add(r * ng + gi) });
+            for i in 0..MX {
+                tot[i][r] = _mm512_fmadd_ps(acc[i][r], sv, tot[i][r]);
+            }
+        }
+    }
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = _mm512_reduce_add_ps(tot[i][r]);
+        }
+    }
+    out
+}
+
+/// Per-channel int4 (unscaled): `Σ_j q[r][j] x_i[j]`, `k % 32 == 0`.
+///
+/// # Safety
+/// Each `x[i]..x[i]+k` and `w..w+RR*k/2` readable; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_i4<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const u8,
+) -> [[f32; RR]; MX] {
+    let lut = i4_lut();
+    let next = w.wrapping_add(PF_BLOCKS * RR * k / 2);
+    let mut a0 = [[_mm512_setzero_ps(); RR]; MX];
+    let mut a1 = [[_mm512_setzero_ps(); RR]; MX];
+    for b in 0..k / 32 {
+        if k / 2 < PF_MAX_ROW_BYTES {
+            prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
+        }
+        // SAFETY: block b covers x[32b..32b+32] and bytes [16b..16b+16] of
+        // each row, all inside their slices.
+        let mut xv = [[_mm512_setzero_ps(); 2]; MX];
+        for i in 0..MX {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            xv[i] = unsafe {
+                [
+                    _mm512_loadu_ps(x[i].add(32 * b)),
+                    _mm512_loadu_ps(x[i].add(32 * b + 16)),
+                ]
+            };
+        }
+        for r in 0..RR {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let (lo, hi) = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b), lut) };
+            for i in 0..MX {
+                a0[i][r] = _mm512_fmadd_ps(lo, xv[i][0], a0[i][r]);
+                a1[i][r] = _mm512_fmadd_ps(hi, xv[i][1], a1[i][r]);
+            }
+        }
+    }
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = _mm512_reduce_add_ps(_mm512_add_ps(a0[i][r], a1[i][r]));
+        }
+    }
+    out
+}
+
+/// Group-wise int4, `g % 32 == 0`. One accumulator per (row, x row) and
+/// group, to fit `RR = 4, MX = 2` in the 32 vector registers.
+///
+/// # Safety
+/// Each `x[i]..x[i]+k`, `w..w+RR*k/2` and `s..s+RR*(k/g)` (scales as f32)
+/// readable; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    g: usize,
+    w: *const u8,
+    s: *const f32,
+) -> [[f32; RR]; MX] {
+    let lut = i4_lut();
+    let ng = k / g;
+    let next = w.wrapping_add(PF_BLOCKS * RR * k / 2);
+    let mut tot = [[_mm512_setzero_ps(); RR]; MX];
+    for gi in 0..ng {
+        let mut acc = [[_mm512_setzero_ps(); RR]; MX];
+        for b in gi * g / 32..(gi + 1) * g / 32 {
+            if k / 2 < PF_MAX_ROW_BYTES {
+                prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
+            }
+            // SAFETY: block b < k / 32: inside every x[i] and every row.
+            let mut xv = [[_mm512_setzero_ps(); 2]; MX];
+            for i in 0..MX {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                xv[i] = unsafe {
+                    [
+                        _mm512_loadu_ps(x[i].add(32 * b)),
+                        _mm512_loadu_ps(x[i].add(32 * b + 16)),
+                    ]
+                };
+            }
+            for r in 0..RR {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                let (lo, hi) = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b), lut) };
+                for i in 0..MX {
+                    acc[i][r] = _mm512_fmadd_ps(lo, xv[i][0], acc[i][r]);
+                    acc[i][r] = _mm512_fmadd_ps(hi, xv[i][1], acc[i][r]);
+                }
+            }
+        }
+        for r in 0..RR {
+            // SAFETY: r * ng + gi < RR * ng.
+            let sv = _mm512_set1_ps(unsafe { *s.add(r * ng + gi) });
+            for i in 0..MX {
+                tot[i][r] = _mm512_fmadd_ps(acc[i][r], sv, tot[i][r]);
+            }
+        }
+    }
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = _mm512_reduce_add_ps(tot[i][r]);
+        }
+    }
+    out
+}
+
+/// Activation rows handled together (weights widened once for both).
+const MX_MAX: usize = 2;
+
+/// For the `MX` output rows `outs`, runs `$body` (which yields
+/// `[[f32; RR]; MX]` for weight rows `r0..r0+RR`) on blocks of `R` rows,
+/// then of 1 row.
+macro_rules! for_row_blocks {
+    ($outs:expr, $mx:ident, |$r0:ident, $rr:ident| $body:expr) => {{
+        let outs: &mut [&mut [f32]; $mx] = $outs;
+        let n = outs[0].len();
+        let mut $r0 = 0;
+        while $r0 + R <= n {
+            const $rr: usize = R;
+            let v: [[f32; R]; $mx] = $body;
+            for i in 0..$mx {
+                outs[i][$r0..$r0 + R].copy_from_slice(&v[i]);
+            }
+            $r0 += R;
+        }
+        while $r0 < n {
+            const $rr: usize = 1;
+            let v: [[f32; 1]; $mx] = $body;
+            for i in 0..$mx {
+                outs[i][$r0] = v[i][0];
+            }
+            $r0 += 1;
+        }
+    }};
+}
+
+/// `outs[i][r] = W[r] · x_i` for `MX` activation rows.
+///
+/// # Safety
+/// Each `x[i]..x[i]+k` readable, every `outs[i]` as long as `outs[0]`,
+/// `check_rows(k, w, outs[0].len())` passed, and for group schemes `sf`
+/// holds the group scales of those rows as f32.
+unsafe fn gemv_mx<const MX: usize>(
+    _isa: Avx512Isa,
+    x: [*const f32; MX],
+    k: usize,
+    w: Rows<'_>,
+    sf: &[f32],
+    outs: &mut [&mut [f32]; MX],
+) {
+    // SAFETY (every call below): `_isa` proves the target features; the
+    // caller's `check_rows` bounds every weight/scale pointer to `n` rows and
+    // guarantees the group rules each kernel relies on.
+    match w {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        Rows::F32(d) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
+            dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k))
+        }),
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        Rows::F16(d) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
+            dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k))
+        }),
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        Rows::BF16(d) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
+            dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k))
+        }),
+        Rows::I8(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let v = unsafe { dot_rows::<I8s, RR, MX>(x, k, q.as_ptr().add(r0 * k)) };
+            v.map(|vi| core::array::from_fn(|r| vi[r] * s[r0 + r]))
+        }),
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        Rows::I8G(q, _, g) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
+            dot_rows_i8g::<RR, MX>(
+                x,
+                k,
+                g,
+                q.as_ptr().add(r0 * k),
+                sf.as_ptr().add(r0 * (k / g)),
+            )
+        }),
+        Rows::I4(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            let v = unsafe { dot_rows_i4::<RR, MX>(x, k, q.as_ptr().add(r0 * k / 2)) };
+            v.map(|vi| core::array::from_fn(|r| vi[r] * s[r0 + r]))
+        }),
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        Rows::I4G(q, _, g) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
+            dot_rows_i4g::<RR, MX>(
+                x,
+                k,
+                g,
+                q.as_ptr().add(r0 * k / 2),
+                sf.as_ptr().add(r0 * (k / g)),
+            )
+        }),
+    }
+}
+
+/// `out[i][r] = W[r] · x[i*k..(i+1)*k]` for every row `r` in `w` and every
+/// activation row `i < out.len()`. Activation rows go in pairs, then one.
+///
+/// # Panics
+/// If `x` is shorter than `out.len()` rows, the output rows differ in
+/// length, or `w` holds fewer rows than they ask for.
+pub(super) fn gemv(isa: Avx512Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let m = out.len();
+    if m == 0 {
+        return;
+    }
+    let n = out[0].len();
+    assert!(
+        x.len() >= m * k,
+        "gemv: x has {} values for {m} rows of k = {k}",
+        x.len()
+    );
+    assert!(
+        out.iter().all(|o| o.len() == n),
+        "gemv: output rows differ in length"
+    );
+    super::check_rows(k, w, n);
+    let xp = |i: usize| x[i * k..].as_ptr();
+    // Group scales as f32, once per call (F16C, via `half`): the kernels
+    // then broadcast them straight from memory, which costs no ALU uops
+    // (an f16 broadcast + convert per group costs int4-g32 about 30%).
+    SCALES.with_borrow_mut(|sf| {
+        sf.clear();
+        if let Rows::I8G(_, s, g) | Rows::I4G(_, s, g) = w {
+            let s: &[half::f16] = s[..n * (k / g)].reinterpret_cast();
+            sf.resize(s.len(), 0.0);
+            s.convert_to_f32_slice(sf);
+        }
+        let sf: &[f32] = sf;
+        let mut i = 0;
+        while i < m {
+            if i + MX_MAX <= m {
+                let [o0, o1] = &mut out[i..i + 2] else {
+                    unreachable!()
+                };
+                // SAFETY: rows i, i+1 of x hold k values each; output
+                // lengths, `check_rows` and the f32 scales checked above.
+                unsafe {
+                    gemv_mx::<2>(
+                        isa,
+                        [xp(i), xp(i + 1)],
+                        k,
+                        w,
+                        sf,
+                        &mut [&mut **o0, &mut **o1],
+                    )
+                };
+                i += 2;
+            } else {
+                // SAFETY: as above, for row i.
+                unsafe { gemv_mx::<1>(isa, [xp(i)], k, w, sf, &mut [&mut *out[i]]) };
+                i += 1;
+            }
+        }
+    });
+}
+
+thread_local! {
+    /// Per-thread f32 copy of the current task's group scales.
+    static SCALES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `dst[j..] = L(w[j..]) · scale`, `len` values (`scale = None`: no multiply).
+///
+/// # Safety
+/// `w..w+len` readable, `dst..dst+len` writable; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn dequant_run<L: Load16>(
+    w: *const L::Elem,
+    len: usize,
+    scale: Option<__m512>,
+    dst: *mut f32,
+) {
+    let mut j = 0;
+    // SAFETY (loads and stores): j + 16 <= len, or the masked tail of
+    // `len - j` lanes.
+    while j + 16 <= len {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let mut v = unsafe { L::load(w.add(j)) };
+        if let Some(s) = scale {
+            v = _mm512_mul_ps(v, s);
+        }
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        unsafe { _mm512_storeu_ps(dst.add(j), v) };
+        j += 16;
+    }
+    if j < len {
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        let mut v = unsafe { L::load_tail(w.add(j), len - j) };
+        if let Some(s) = scale {
+            v = _mm512_mul_ps(v, s);
+        }
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        unsafe { _mm512_mask_storeu_ps(dst.add(j), tail_mask(len - j), v) };
+    }
+}
+
+/// Dequantizes every row of `w` into `dst` (`rows × k`), bit-identical to
+/// the scalar twin (one f32 multiply per weight).
+///
+/// # Safety
+/// `check_rows(k, w, dst.len() / k)` passed; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+unsafe fn dequant_impl(k: usize, w: Rows<'_>, dst: &mut [f32]) {
+    if k == 0 {
+        return;
+    }
+    let n = dst.len() / k;
+    let lut = i4_lut();
+    for r in 0..n {
+        let d = dst[r * k..(r + 1) * k].as_mut_ptr();
+        // SAFETY (every arm): `check_rows` gave each row `r < n` its `k`
+        // weights (k/2 bytes for int4) and scales; `d` has `k` slots.
+        match w {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::F32(v) => unsafe { dequant_run::<F32s>(v.as_ptr().add(r * k), k, None, d) },
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::F16(v) => unsafe { dequant_run::<F16s>(v.as_ptr().add(r * k), k, None, d) },
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::BF16(v) => unsafe { dequant_run::<BF16s>(v.as_ptr().add(r * k), k, None, d) },
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::I8(q, s) => unsafe {
+                dequant_run::<I8s>(q.as_ptr().add(r * k), k, Some(_mm512_set1_ps(s[r])), d)
+            },
+            Rows::I8G(q, s, g) => {
+                for gi in 0..k / g {
+                    let sv = splat_f16(s[r * (k / g) + gi]);
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    unsafe {
+                        dequant_run::<I8s>(
+                            q.as_ptr().add(r * k + gi * g),
+                            g,
+                            Some(sv),
+                            d.add(gi * g),
+                        )
+                    }
+                }
+            }
+            Rows::I4(q, s) => {
+                for b in 0..k / 32 {
+                    let sv = _mm512_set1_ps(s[r]);
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    unsafe {
+                        dequant_i4_block(q.as_ptr().add(r * k / 2 + 16 * b), lut, sv, d.add(32 * b))
+                    }
+                }
+            }
+            Rows::I4G(q, s, g) => {
+                for b in 0..k / 32 {
+                    let sv = splat_f16(s[r * (k / g) + 32 * b / g]);
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    unsafe {
+                        dequant_i4_block(q.as_ptr().add(r * k / 2 + 16 * b), lut, sv, d.add(32 * b))
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `dst[0..32] = unpack(p[0..16]) · scale`.
+///
+/// # Safety
+/// `p..p+16` readable, `dst..dst+32` writable; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn dequant_i4_block(p: *const u8, lut: __m512, scale: __m512, dst: *mut f32) {
+    // SAFETY: as the caller guarantees.
+    unsafe {
+        let (lo, hi) = load_i4_block(p, lut);
+        _mm512_storeu_ps(dst, _mm512_mul_ps(lo, scale));
+        _mm512_storeu_ps(dst.add(16), _mm512_mul_ps(hi, scale));
+    }
+}
+
+/// Dequantizes `dst.len() / k` rows of `w` into `dst`.
+///
+/// # Panics
+/// If `w` holds fewer rows than `dst` asks for, or the int layout rules
+/// (`g % 16`, `k % 32`, ...) are broken.
+pub(super) fn dequant(_isa: Avx512Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
+    if k == 0 {
+        return;
+    }
+    assert!(dst.len() % k == 0);
+    super::check_rows(k, w, dst.len() / k);
+    // SAFETY: `_isa` proves the target features; `check_rows` passed.
+    unsafe { dequant_impl(k, w, dst) }
+}

@@ -1,0 +1,174 @@
+//! `out = x · Wᵀ + b` for any [`QMatrix`], split over output channels.
+//!
+//! * **Decode / small m** (`m <= GEMV_MAX_M`): the kernel's GEMV streams
+//!   each weight row once per task and dots it with every row of `x`
+//!   (a task's rows stay in L2 across the `m` passes).
+//! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
+//!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
+//!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
+//!
+//! # Determinism
+//! Work is cut into column blocks whose size is a function of the shape
+//! only, never of the thread count, and every block computes its outputs
+//! over the full `k` itself. Rayon only chooses which thread runs which
+//! block, so results are bitwise identical for 1, 2 or any number of
+//! threads (tested).
+
+use faer::linalg::matmul::matmul;
+use faer::prelude::ReborrowMut;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+use std::cell::RefCell;
+
+use super::format::{QMatrix, Rows};
+use super::kernels::{Kernel, selected_kernel};
+
+/// Largest `m` that goes through the GEMV kernel rather than dequant + GEMM.
+pub const GEMV_MAX_M: usize = 8;
+/// Output channels per prefill task (one f32 weight panel of `GEMM_PANEL × k`).
+pub const GEMM_PANEL: usize = 128;
+/// Target weight bytes streamed per decode task: large enough to amortize
+/// rayon's per-task cost (~µs), small enough to balance two cores.
+const GEMV_TASK_BYTES: usize = 256 << 10;
+/// At least this many decode tasks when the matrix is small.
+const GEMV_MIN_TASKS: usize = 16;
+
+/// `out[m, n] = x[m, k] · W[n, k]ᵀ (+ bias[n])` with the process-wide kernel
+/// ([`selected_kernel`]), parallel over output channels in the current
+/// rayon pool.
+///
+/// # Panics
+/// If `x.len() != m * k`, `out.len() != m * n`, `bias.len() != n`, or the
+/// kernel forced by `AVBLIP_KERNEL` is unknown or unsupported here.
+pub fn matmul_q(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &mut [f32], m: usize) {
+    let kernel = selected_kernel().unwrap_or_else(|e| panic!("{e}"));
+    matmul_q_with(kernel, x, w, bias, out, m)
+}
+
+/// [`matmul_q`] with an explicit kernel (for tests and benchmarks).
+///
+/// # Panics
+/// If `x.len() != m * k`, `out.len() != m * n` or `bias.len() != n`.
+pub fn matmul_q_with(
+    kernel: Kernel,
+    x: &[f32],
+    w: &QMatrix<'_>,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    m: usize,
+) {
+    let (n, k) = (w.n(), w.k());
+    assert_eq!(
+        x.len(),
+        m * k,
+        "matmul_q: x has {} values, shape [{m}, {k}]",
+        x.len()
+    );
+    assert_eq!(
+        out.len(),
+        m * n,
+        "matmul_q: out has {} values, shape [{m}, {n}]",
+        out.len()
+    );
+    if let Some(b) = bias {
+        assert_eq!(b.len(), n, "matmul_q: bias has {} values, n = {n}", b.len());
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        for row in out.chunks_exact_mut(n) {
+            match bias {
+                Some(b) => row.copy_from_slice(b),
+                None => row.fill(0.0),
+            }
+        }
+        return;
+    }
+    let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
+    if m <= GEMV_MAX_M {
+        let rows = gemv_task_rows(w);
+        out_mat
+            .par_col_chunks_mut(rows)
+            .enumerate()
+            .for_each(|(c, o)| {
+                let (r0, nr) = (c * rows, o.ncols());
+                let mut rows: Vec<&mut [f32]> = o
+                    .row_iter_mut()
+                    .map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut())
+                    .collect();
+                kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows);
+                for o_i in rows {
+                    add_bias(o_i, bias, r0);
+                }
+            });
+    } else {
+        let x = MatRef::from_row_major_slice(x, m, k);
+        out_mat
+            .par_col_chunks_mut(GEMM_PANEL)
+            .enumerate()
+            .for_each(|(c, mut o)| {
+                let (r0, nr) = (c * GEMM_PANEL, o.ncols());
+                let wr = w.rows(r0, r0 + nr);
+                with_panel(kernel, k, wr, nr, |panel| {
+                    // o[m, nr] = x[m, k] · panel[nr, k]ᵀ
+                    let p = MatRef::from_row_major_slice(panel, nr, k);
+                    matmul(
+                        o.rb_mut(),
+                        Accum::Replace,
+                        x,
+                        p.transpose(),
+                        1.0f32,
+                        Par::Seq,
+                    );
+                });
+                if bias.is_some() {
+                    for i in 0..m {
+                        let o_i = o
+                            .rb_mut()
+                            .row_mut(i)
+                            .try_as_row_major_mut()
+                            .expect("row-major")
+                            .as_slice_mut();
+                        add_bias(o_i, bias, r0);
+                    }
+                }
+            });
+    }
+}
+
+/// Output channels per decode task: a function of the shape only.
+fn gemv_task_rows(w: &QMatrix<'_>) -> usize {
+    let n = w.n();
+    let row_bytes = (w.weight_bytes() / n.max(1)).max(1);
+    let by_bytes = GEMV_TASK_BYTES / row_bytes;
+    let by_count = n.div_ceil(GEMV_MIN_TASKS);
+    by_bytes.min(by_count).next_multiple_of(4).max(4)
+}
+
+fn add_bias(o: &mut [f32], bias: Option<&[f32]>, r0: usize) {
+    if let Some(b) = bias {
+        let nr = o.len();
+        for (v, &b) in o.iter_mut().zip(&b[r0..r0 + nr]) {
+            *v += b;
+        }
+    }
+}
+
+thread_local! {
+    /// Per-thread f32 panel, reused across calls (no page faults per task).
+    static PANEL: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Calls `f` with the `nr × k` f32 rows of `w`: borrowed for f32 weights,
+/// else dequantized into the thread's panel buffer.
+fn with_panel(kernel: Kernel, k: usize, w: Rows<'_>, nr: usize, f: impl FnOnce(&[f32])) {
+    if let Rows::F32(d) = w {
+        return f(&d[..nr * k]);
+    }
+    PANEL.with_borrow_mut(|buf| {
+        buf.resize(nr * k, 0.0);
+        kernel.dequant(k, w, &mut buf[..nr * k]);
+        f(&buf[..nr * k]);
+    });
+}

@@ -1,0 +1,273 @@
+//! Quantized kernels: every kernel this host supports against the scalar
+//! twin, quantization error bounds, and 1-vs-2-thread bitwise determinism.
+//!
+//! Tolerance for GEMV (`m <= GEMV_MAX_M`): the SIMD kernels add the same
+//! products as the scalar twin in a different order (vector lanes, then a
+//! horizontal sum). Each result is within `γ_k · Σ|w_j x_j|` of the exact
+//! value (`γ_k ≈ k · 2⁻²⁴`), so two of them differ by at most
+//! `(k + groups + 2) · ε · Σ|w_j x_j|` with `ε = 2⁻²³` (the extra terms
+//! cover the per-group scale multiply-adds). Prefill (`m > GEMV_MAX_M`)
+//! dequantizes bit-identically and runs the same faer product, so there the
+//! kernels must agree bit for bit.
+
+use avblip_tensor::quant::{
+    GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, available_kernels, matmul_q_with,
+};
+
+/// Small deterministic RNG (xorshift64*) with a Box–Muller Gaussian.
+struct Rng(u64);
+
+impl Rng {
+    fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+    fn gauss(&mut self) -> f32 {
+        let (u, v) = (self.uniform(), self.uniform());
+        ((-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()) as f32
+    }
+    fn vec(&mut self, len: usize) -> Vec<f32> {
+        (0..len).map(|_| self.gauss()).collect()
+    }
+}
+
+const SCHEMES: [QuantScheme; 9] = [
+    QuantScheme::F32,
+    QuantScheme::F16,
+    QuantScheme::BF16,
+    QuantScheme::Int8 { group: 0 },
+    QuantScheme::Int8 { group: 16 },
+    QuantScheme::Int8 { group: 64 },
+    QuantScheme::Int4 { group: 0 },
+    QuantScheme::Int4 { group: 32 },
+    QuantScheme::Int4 { group: 64 },
+];
+
+fn groups(scheme: QuantScheme, k: usize) -> usize {
+    match scheme {
+        QuantScheme::Int8 { group } | QuantScheme::Int4 { group } if group > 0 => k / group,
+        _ => 1,
+    }
+}
+
+/// `Σ_j |w[r][j] · x[i][j]|` in f64, for the tolerance.
+fn abs_dot(wf: &[f32], x: &[f32], k: usize, i: usize, r: usize) -> f64 {
+    (0..k)
+        .map(|j| (wf[r * k + j] as f64 * x[i * k + j] as f64).abs())
+        .sum()
+}
+
+#[test]
+fn every_kernel_matches_scalar_twin() {
+    let kernels = available_kernels();
+    assert!(kernels.contains(&KernelKind::Scalar));
+    eprintln!("kernels on this host: {kernels:?}");
+    let mut rng = Rng(0x5eed);
+    let mut cases = 0;
+    for scheme in SCHEMES {
+        for k in [
+            0usize, 1, 7, 15, 16, 17, 31, 32, 33, 63, 64, 100, 128, 192, 320,
+        ] {
+            if scheme.validate(k).is_err() {
+                continue;
+            }
+            for n in [1usize, 3, 5, 17, 33] {
+                let w = rng.vec(n * k);
+                let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+                let wf = q.to_f32();
+                for m in [1usize, 2, 3, 7, 64] {
+                    let x = rng.vec(m * k);
+                    let bias = rng.vec(n);
+                    let bias = (n % 2 == 1).then_some(&bias[..]);
+                    let mut want = vec![f32::NAN; m * n];
+                    matmul_q_with(Kernel::scalar(), &x, &q, bias, &mut want, m);
+                    // The scalar twin itself against the f64 definition.
+                    for i in 0..m {
+                        for r in 0..n {
+                            let exact: f64 = (0..k)
+                                .map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64)
+                                .sum::<f64>()
+                                + bias.map_or(0.0, |b| b[r] as f64);
+                            let tol = (k + 2 * groups(scheme, k) + 2) as f64
+                                * f32::EPSILON as f64
+                                * (abs_dot(&wf, &x, k, i, r)
+                                    + bias.map_or(0.0, |b| b[r].abs() as f64))
+                                + 1e-30;
+                            let got = want[i * n + r] as f64;
+                            assert!(
+                                (got - exact).abs() <= tol,
+                                "scalar {scheme} m={m} n={n} k={k}: {got} vs {exact}"
+                            );
+                        }
+                    }
+                    for &kind in &kernels {
+                        let kernel = Kernel::new(kind).unwrap();
+                        let mut got = vec![f32::NAN; m * n];
+                        matmul_q_with(kernel, &x, &q, bias, &mut got, m);
+                        let name = kernel.name(scheme);
+                        if m > GEMV_MAX_M {
+                            let same = got
+                                .iter()
+                                .zip(&want)
+                                .all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(
+                                same,
+                                "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical"
+                            );
+                            continue;
+                        }
+                        for i in 0..m {
+                            for r in 0..n {
+                                let (a, b) = (got[i * n + r], want[i * n + r]);
+                                let tol = (k + groups(scheme, k) + 2) as f64
+                                    * f32::EPSILON as f64
+                                    * (abs_dot(&wf, &x, k, i, r)
+                                        + bias.map_or(0.0, |b| b[r].abs() as f64));
+                                assert!(
+                                    ((a - b) as f64).abs() <= tol,
+                                    "{name} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs scalar {b} (tol {tol:e})"
+                                );
+                            }
+                        }
+                        cases += 1;
+                    }
+                }
+            }
+        }
+    }
+    eprintln!("{cases} kernel-vs-scalar GEMV cases");
+}
+
+#[test]
+fn zero_sizes() {
+    for &kind in &available_kernels() {
+        let kernel = Kernel::new(kind).unwrap();
+        for scheme in SCHEMES {
+            // n = 0: nothing to write.
+            let q = QMatrix::quantize(&[], 0, 64, scheme).unwrap();
+            let mut out: Vec<f32> = vec![];
+            matmul_q_with(kernel, &[0.5; 64], &q, None, &mut out, 1);
+            // m = 0.
+            let q = QMatrix::quantize(&[1.0; 64 * 2], 2, 64, scheme).unwrap();
+            matmul_q_with(kernel, &[], &q, None, &mut out, 0);
+            // k = 0: out = bias.
+            let q = QMatrix::quantize(&[], 3, 0, scheme).unwrap();
+            let mut out = vec![f32::NAN; 2 * 3];
+            matmul_q_with(kernel, &[], &q, Some(&[1.0, 2.0, 3.0]), &mut out, 2);
+            assert_eq!(out, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0], "{scheme} k=0");
+        }
+    }
+}
+
+/// Relative Frobenius error of the dequantized weights and of `W·x`.
+fn rel_errors(scheme: QuantScheme, n: usize, k: usize, rng: &mut Rng) -> (f64, f64) {
+    let w = rng.vec(n * k);
+    let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+    let wf = q.to_f32();
+    let rel = |a: &[f32], b: &[f32]| {
+        let num: f64 = a
+            .iter()
+            .zip(b)
+            .map(|(&a, &b)| ((a - b) as f64).powi(2))
+            .sum();
+        let den: f64 = b.iter().map(|&b| (b as f64).powi(2)).sum();
+        (num / den).sqrt()
+    };
+    let x = rng.vec(k);
+    let mut y = vec![0.0; n];
+    let mut y_ref = vec![0.0; n];
+    matmul_q_with(Kernel::best(), &x, &q, None, &mut y, 1);
+    let f = QMatrix::from_f32(&w, n, k);
+    matmul_q_with(Kernel::scalar(), &x, &f, None, &mut y_ref, 1);
+    (rel(&wf, &w), rel(&y, &y_ref))
+}
+
+#[test]
+fn quantization_error_bounds() {
+    let mut rng = Rng(42);
+    let (n, k) = (256, 1024);
+    for (scheme, bound) in [
+        (QuantScheme::F16, 1e-3),
+        (QuantScheme::BF16, 5e-3),
+        (QuantScheme::Int8 { group: 0 }, 0.01),
+        (QuantScheme::Int8 { group: 64 }, 0.01),
+        (QuantScheme::Int4 { group: 32 }, 0.10),
+        (QuantScheme::Int4 { group: 128 }, 0.12),
+    ] {
+        let (we, ye) = rel_errors(scheme, n, k, &mut rng);
+        eprintln!("{scheme}: weight rel err {we:.5}, output rel err {ye:.5}");
+        assert!(we < bound, "{scheme}: weight rel err {we} >= {bound}");
+        assert!(
+            ye < 1.5 * bound,
+            "{scheme}: output rel err {ye} >= {}",
+            1.5 * bound
+        );
+    }
+    let (we, _) = rel_errors(QuantScheme::F32, 8, 64, &mut rng);
+    assert_eq!(we, 0.0);
+}
+
+#[test]
+fn bitwise_identical_for_1_and_2_threads() {
+    let mut rng = Rng(7);
+    let (n, k) = (517, 256);
+    let w = rng.vec(n * k);
+    let bias = rng.vec(n);
+    let pools: Vec<rayon::ThreadPool> = [1, 2]
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+        })
+        .collect();
+    for scheme in SCHEMES {
+        let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+        for &kind in &available_kernels() {
+            let kernel = Kernel::new(kind).unwrap();
+            for m in [1usize, 3, 64] {
+                let x = rng.vec(m * k);
+                let run = |pool: &rayon::ThreadPool| {
+                    let mut out = vec![0.0f32; m * n];
+                    pool.install(|| matmul_q_with(kernel, &x, &q, Some(&bias), &mut out, m));
+                    out
+                };
+                let (a, b) = (run(&pools[0]), run(&pools[1]));
+                assert!(
+                    a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{} {scheme} m={m}: 1 vs 2 threads differ",
+                    kernel.name(scheme)
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn misaligned_view_matches_owned() {
+    let mut rng = Rng(9);
+    let (n, k) = (9, 128);
+    let w = rng.vec(n * k);
+    let x = rng.vec(k);
+    for scheme in SCHEMES {
+        let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+        let (d, s) = (q.data_bytes(), q.scale_bytes());
+        let mut want = vec![0.0; n];
+        matmul_q_with(Kernel::best(), &x, &q, None, &mut want, 1);
+        // Put data and scales at odd addresses inside one buffer.
+        let mut buf = vec![0u8; d.len() + s.len() + 2];
+        buf[1..1 + d.len()].copy_from_slice(&d);
+        buf[2 + d.len()..].copy_from_slice(&s);
+        let v =
+            QMatrix::from_bytes(scheme, n, k, &buf[1..1 + d.len()], &buf[2 + d.len()..]).unwrap();
+        let mut got = vec![0.0; n];
+        matmul_q_with(Kernel::best(), &x, &v, None, &mut got, 1);
+        assert_eq!(got, want, "{scheme}");
+    }
+}
