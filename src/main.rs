@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 mod plan;
+mod quantize;
 mod score;
 
 /// avblip: BLIP-2 / OPT inference on the CPU, token-exact with Hugging Face
@@ -68,6 +69,14 @@ enum Command {
     ///
     /// Example: avblip score --refs refs.json --hyps hyps.json --json
     Score(score::ScoreArgs),
+    /// Convert a model directory's weight matrices to int8, int4, f16 or bf16 (packed, mmap-ready).
+    ///
+    /// Example: avblip quantize --model tests/fixtures/opt/tiny-preln --to int8 --out /tmp/tiny-int8
+    ///
+    /// int8 = one scale per output channel; int8-gG / int4-gG = one f16 scale per G weights
+    /// (int4 needs in-features divisible by 32). Matrices whose width the group does not divide
+    /// are kept as per-channel int8; lookup tables (positions) and vectors stay f32.
+    Quantize(quantize::QuantizeArgs),
 }
 
 #[derive(Args)]
@@ -138,6 +147,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Generate(a) => pool.install(|| generate_cmd(&a)),
         Command::Plan(a) => pool.install(|| plan::run(&a)),
         Command::Score(a) => score::run(&a),
+        Command::Quantize(a) => pool.install(|| quantize::run(&a)),
     }
 }
 

@@ -5,7 +5,7 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use avblip_tensor::{Buffer, ByteSource};
+use avblip_tensor::{Buffer, ByteSource, Bytes};
 use half::{bf16, f16};
 use memmap2::Mmap;
 
@@ -284,6 +284,20 @@ impl Checkpoint {
     pub fn i64(&self, name: &str) -> Result<(Vec<i64>, Vec<usize>), LoadError> {
         let (file, info) = self.locate(name).ok_or_else(|| self.missing(name))?;
         Ok((file.i64(name).expect("located")?, info.shape.clone()))
+    }
+
+    /// The raw bytes of `name` (zero-copy), its dtype and shape.
+    pub fn raw(&self, name: &str) -> Result<(Bytes, Dtype, Vec<usize>), LoadError> {
+        let (file, info) = self.locate(name).ok_or_else(|| self.missing(name))?;
+        let src: Arc<dyn ByteSource> = file.map.clone();
+        let bytes = Bytes::shared(src, info.start, info.end - info.start).expect("validated offsets");
+        Ok((bytes, info.dtype, info.shape.clone()))
+    }
+
+    /// The value of `__metadata__` key `key` in the file holding `name`.
+    pub fn tensor_metadata(&self, name: &str, key: &str) -> Option<&str> {
+        let (file, _) = self.locate(name)?;
+        file.metadata.get(key).map(String::as_str)
     }
 
     /// `name` as f32 values with its shape, whatever the shape.

@@ -12,7 +12,7 @@ use avblip_tensor::attention::{attention, AttnDims, Mask};
 use avblip_tensor::{ops, Buffer};
 use serde::Deserialize;
 
-use crate::nn::{LayerNorm, Linear};
+use crate::nn::{LayerNorm, Linear, Weight};
 
 /// The `context.fusion` block of an AVBLIP config.
 #[derive(Clone, Debug, Deserialize)]
@@ -66,7 +66,7 @@ fn split_in_proj(vb: &VarBuilder<'_>, d: usize) -> Result<[Linear; 3], LoadError
     let w = vb.get("in_proj_weight", &[3 * d, d])?;
     let b = vb.get("in_proj_bias", &[3 * d])?;
     let part = |i: usize| Linear {
-        weight: Buffer::owned(w.as_slice()[i * d * d..(i + 1) * d * d].to_vec()),
+        weight: Weight::F32(Buffer::owned(w.as_slice()[i * d * d..(i + 1) * d * d].to_vec())),
         bias: Some(Buffer::owned(b.as_slice()[i * d..(i + 1) * d].to_vec())),
         n_out: d,
         n_in: d,

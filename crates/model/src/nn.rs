@@ -2,13 +2,99 @@
 //! Face names.
 
 use avblip_loader::{LoadError, VarBuilder};
-use avblip_tensor::{matmul, ops, Buffer};
+use avblip_tensor::quant::{self, QMatrix, QuantScheme};
+use avblip_tensor::{matmul, ops, Buffer, Bytes};
+
+/// `__metadata__` key prefix marking a packed (quantized) weight: `quant:{name}` = scheme.
+pub const QUANT_KEY: &str = "quant:";
+/// Suffix of the scales tensor of a packed weight `{name}` → `{name}_scales`.
+pub const SCALES_SUFFIX: &str = "_scales";
+
+/// How a weight matrix is stored.
+#[derive(Clone, Debug)]
+pub enum Weight {
+    /// Plain f32 `[n, k]`, multiplied through faer.
+    F32(Buffer),
+    /// A packed [`QuantScheme`] (f16, bf16, int8, int4), multiplied by the
+    /// dispatched `quant` kernels; zero-copy from the mapped file.
+    Packed {
+        /// The scheme.
+        scheme: QuantScheme,
+        /// Packed data (`scheme.data_bytes(n, k)` bytes).
+        data: Bytes,
+        /// Scales (`scheme.scale_bytes(n, k)` bytes; empty for f16/bf16).
+        scales: Bytes,
+    },
+}
+
+impl Weight {
+    /// Loads `{vb}.{name}` `[n, k]`, packed when the file marks it so.
+    pub fn load(vb: &VarBuilder<'_>, name: &str, n: usize, k: usize) -> Result<Self, LoadError> {
+        let full = vb.name(name);
+        let ck = vb.checkpoint();
+        let Some(scheme) = ck.tensor_metadata(&full, &format!("{QUANT_KEY}{full}")) else {
+            return Ok(Weight::F32(vb.get(name, &[n, k])?));
+        };
+        let path = ck.locate(&full).map(|(f, _)| f.path().to_path_buf()).unwrap_or_default();
+        let bad = |msg: String| LoadError::Corrupt { path: path.clone(), msg: format!("packed weight `{full}`: {msg}") };
+        let scheme = QuantScheme::parse(scheme).map_err(|e| bad(e.to_string()))?;
+        let (data, _, _) = ck.raw(&full)?;
+        let scales = if scheme.scale_bytes(n, k) > 0 { ck.raw(&format!("{full}{SCALES_SUFFIX}"))?.0 } else { Bytes::owned(&[]) };
+        // Validate once (lengths, group rules); keep an aligned copy if the file's bytes are not.
+        let view = QMatrix::from_bytes(scheme, n, k, data.as_slice(), scales.as_slice()).map_err(|e| bad(e.to_string()))?;
+        let (data, scales) =
+            if view.is_borrowed() { (data, scales) } else { (Bytes::owned(data.as_slice()), Bytes::owned(scales.as_slice())) };
+        Ok(Weight::Packed { scheme, data, scales })
+    }
+
+    /// The packed view (`Packed` only).
+    fn view(&self, n: usize, k: usize) -> Option<QMatrix<'_>> {
+        match self {
+            Weight::F32(_) => None,
+            Weight::Packed { scheme, data, scales } => {
+                Some(QMatrix::from_bytes(*scheme, n, k, data.as_slice(), scales.as_slice()).expect("validated at load"))
+            }
+        }
+    }
+
+    /// Bytes read per use (what a decode step streams from memory).
+    pub fn bytes(&self) -> usize {
+        match self {
+            Weight::F32(b) => b.len() * 4,
+            Weight::Packed { data, scales, .. } => data.len() + scales.len(),
+        }
+    }
+
+    /// The scheme name (`f32` for plain weights).
+    pub fn scheme(&self) -> QuantScheme {
+        match self {
+            Weight::F32(_) => QuantScheme::F32,
+            Weight::Packed { scheme, .. } => *scheme,
+        }
+    }
+
+    /// Row `r` of the `[n, k]` matrix as f32 (embedding lookup).
+    pub fn row(&self, r: usize, n: usize, k: usize, dst: &mut [f32]) {
+        match self {
+            Weight::F32(b) => dst.copy_from_slice(&b.as_slice()[r * k..(r + 1) * k]),
+            Weight::Packed { .. } => self.view(n, k).expect("packed").dequantize_row(r, dst),
+        }
+    }
+
+    /// `y[m, n] = x[m, k] · Wᵀ (+ bias)`.
+    pub fn matmul(&self, x: &[f32], m: usize, k: usize, bias: Option<&[f32]>, n: usize, y: &mut [f32]) {
+        match self {
+            Weight::F32(w) => matmul::linear(x, m, k, w.as_slice(), bias, n, y),
+            Weight::Packed { .. } => quant::matmul_q(&x[..m * k], &self.view(n, k).expect("packed"), bias, &mut y[..m * n], m),
+        }
+    }
+}
 
 /// `y = x · Wᵀ + b` with `W` stored `[out, in]` as in PyTorch.
 #[derive(Clone, Debug)]
 pub struct Linear {
     /// `[n_out, n_in]`.
-    pub weight: Buffer,
+    pub weight: Weight,
     /// `[n_out]`.
     pub bias: Option<Buffer>,
     /// Output features.
@@ -21,7 +107,7 @@ impl Linear {
     /// Loads `{prefix}.weight` `[n_out, n_in]` and, if `bias`, `{prefix}.bias` `[n_out]`.
     pub fn load(vb: &VarBuilder<'_>, n_in: usize, n_out: usize, bias: bool) -> Result<Self, LoadError> {
         Ok(Linear {
-            weight: vb.get("weight", &[n_out, n_in])?,
+            weight: Weight::load(vb, "weight", n_out, n_in)?,
             bias: if bias { Some(vb.get("bias", &[n_out])?) } else { None },
             n_out,
             n_in,
@@ -38,7 +124,7 @@ impl Linear {
     /// Like [`Linear::forward`], writing into `y` (`[m, n_out]`).
     pub fn forward_into(&self, x: &[f32], m: usize, y: &mut [f32]) {
         let bias = self.bias.as_ref().map(Buffer::as_slice);
-        matmul::linear(x, m, self.n_in, self.weight.as_slice(), bias, self.n_out, y);
+        self.weight.matmul(x, m, self.n_in, bias, self.n_out, y);
     }
 }
 

@@ -15,10 +15,10 @@ use std::path::{Path, PathBuf};
 
 use avblip_loader::{read_json, Checkpoint, LoadError, VarBuilder};
 use avblip_tensor::attention::{attention, AttnDims, Mask};
-use avblip_tensor::{matmul, ops, Buffer};
+use avblip_tensor::{ops, Buffer};
 use serde::Deserialize;
 
-use crate::nn::{LayerNorm, Linear};
+use crate::nn::{LayerNorm, Linear, Weight};
 use crate::ModelError;
 
 /// `config.json` of an OPT model (HF `OPTConfig`, with its defaults).
@@ -171,13 +171,13 @@ pub struct OptLayer {
 pub struct OptModel {
     /// The configuration.
     pub config: OptConfig,
-    embed_tokens: Buffer,
+    embed_tokens: Weight,
     embed_positions: Buffer,
     project_in: Option<Linear>,
     project_out: Option<Linear>,
     layers: Vec<OptLayer>,
     final_layer_norm: Option<LayerNorm>,
-    lm_head: Buffer,
+    lm_head: Weight,
     /// Where the decoder's tensors were found (`model.decoder`, `decoder`, …).
     pub prefix: String,
 }
@@ -233,7 +233,7 @@ impl OptModel {
         let vb = VarBuilder::new(ckpt, &prefix);
         let c = &config;
         let (h, e, f) = (c.hidden_size, c.embed_dim(), c.ffn_dim);
-        let embed_tokens = vb.pp("embed_tokens").get("weight", &[c.vocab_size, e])?;
+        let embed_tokens = Weight::load(&vb.pp("embed_tokens"), "weight", c.vocab_size, e)?;
         let embed_positions = vb.pp("embed_positions").get("weight", &[c.max_position_embeddings + POSITION_OFFSET, h])?;
         let (project_in, project_out) = if e != h {
             (
@@ -271,8 +271,11 @@ impl OptModel {
             None => vec!["lm_head.weight".into()],
         };
         let lm_head = match head_candidates.iter().find(|n| ckpt.contains(n)) {
-            Some(n) if !c.tie_word_embeddings || ckpt.contains(n) => ckpt.f32(n, &[c.vocab_size, e])?,
-            _ => embed_tokens.clone(),
+            Some(n) => {
+                let (scope, last) = n.rsplit_once('.').unwrap_or(("", n));
+                Weight::load(&VarBuilder::new(ckpt, scope), last, c.vocab_size, e)?
+            }
+            None => embed_tokens.clone(),
         };
         Ok(OptModel {
             config,
@@ -285,6 +288,23 @@ impl OptModel {
             lm_head,
             prefix,
         })
+    }
+
+    /// Weight bytes streamed by one decode step (every matrix once, the
+    /// position row and LayerNorms aside).
+    pub fn decode_weight_bytes(&self) -> usize {
+        let lin = |l: &Linear| l.weight.bytes() + l.bias.as_ref().map_or(0, |b| b.len() * 4);
+        let layers: usize = self
+            .layers
+            .iter()
+            .map(|l| lin(&l.q_proj) + lin(&l.k_proj) + lin(&l.v_proj) + lin(&l.out_proj) + lin(&l.fc1) + lin(&l.fc2))
+            .sum();
+        layers + self.lm_head.bytes() + self.project_in.as_ref().map_or(0, lin) + self.project_out.as_ref().map_or(0, lin)
+    }
+
+    /// The storage scheme of the decoder's largest matrices (`fc1` of layer 0).
+    pub fn scheme(&self) -> avblip_tensor::quant::QuantScheme {
+        self.layers.first().map_or(avblip_tensor::quant::QuantScheme::F32, |l| l.fc1.weight.scheme())
     }
 
     /// Width of token embeddings (what a prefix of input embeddings must have).
@@ -304,18 +324,14 @@ impl OptModel {
 
     /// `embed_tokens(ids)`: `[ids.len(), embed_dim]`.
     pub fn embed(&self, ids: &[u32]) -> Result<Vec<f32>, ModelError> {
-        let e = self.embed_dim();
-        let table = self.embed_tokens.as_slice();
-        let mut out = Vec::with_capacity(ids.len() * e);
-        for &id in ids {
+        let (e, v) = (self.embed_dim(), self.config.vocab_size);
+        let mut out = vec![0.0; ids.len() * e];
+        for (row, &id) in out.chunks_exact_mut(e.max(1)).zip(ids) {
             let id = id as usize;
-            if id >= self.config.vocab_size {
-                return Err(ModelError::Input(format!(
-                    "token id {id} is outside the model's vocabulary of {} rows",
-                    self.config.vocab_size
-                )));
+            if id >= v {
+                return Err(ModelError::Input(format!("token id {id} is outside the model's vocabulary of {v} rows")));
             }
-            out.extend_from_slice(&table[id * e..(id + 1) * e]);
+            self.embed_tokens.row(id, v, e, row);
         }
         Ok(out)
     }
@@ -441,7 +457,7 @@ impl OptModel {
         };
         let v = c.vocab_size;
         let mut logits = vec![0.0; keep.len() * v];
-        matmul::linear(&last, keep.len(), e, self.lm_head.as_slice(), None, v, &mut logits);
+        self.lm_head.matmul(&last, keep.len(), e, None, v, &mut logits);
         Ok(logits)
     }
 }

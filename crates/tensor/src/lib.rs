@@ -39,4 +39,4 @@ pub mod quant;
 mod storage;
 
 pub use pool::{default_num_threads, physical_cores, ThreadPool};
-pub use storage::{Buffer, ByteSource};
+pub use storage::{Buffer, ByteSource, Bytes};

@@ -87,3 +87,66 @@ impl fmt::Debug for Buffer {
         write!(f, "Buffer(len={}, zero_copy={})", self.len(), self.is_zero_copy())
     }
 }
+
+/// A run of bytes: a zero-copy view into a shared source (an mmapped file), or
+/// an owned, 8-byte-aligned copy.
+#[derive(Clone)]
+pub struct Bytes {
+    src: Arc<dyn ByteSource>,
+    offset: usize,
+    len: usize,
+}
+
+/// Owned bytes stored in `u64` words so the start is 8-byte aligned.
+struct AlignedBytes {
+    words: Vec<u64>,
+    len: usize,
+}
+
+impl ByteSource for AlignedBytes {
+    fn bytes(&self) -> &[u8] {
+        // SAFETY: `words` holds at least `len` initialized bytes; u8 has no
+        // alignment or validity requirements.
+        unsafe { std::slice::from_raw_parts(self.words.as_ptr().cast::<u8>(), self.len) }
+    }
+}
+
+impl Bytes {
+    /// A view of `len` bytes at `offset` of `src`; `None` when out of bounds.
+    pub fn shared(src: Arc<dyn ByteSource>, offset: usize, len: usize) -> Option<Self> {
+        (offset.checked_add(len)? <= src.bytes().len()).then_some(Bytes { src, offset, len })
+    }
+
+    /// An aligned owned copy of `data`.
+    pub fn owned(data: &[u8]) -> Self {
+        let mut words = vec![0u64; data.len().div_ceil(8)];
+        for (w, c) in words.iter_mut().zip(data.chunks(8)) {
+            let mut b = [0u8; 8];
+            b[..c.len()].copy_from_slice(c);
+            *w = u64::from_ne_bytes(b);
+        }
+        let len = data.len();
+        Bytes { src: Arc::new(AlignedBytes { words, len }), offset: 0, len }
+    }
+
+    /// The bytes.
+    pub fn as_slice(&self) -> &[u8] {
+        &self.src.bytes()[self.offset..self.offset + self.len]
+    }
+
+    /// Length in bytes.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+impl fmt::Debug for Bytes {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Bytes(len={})", self.len)
+    }
+}
