@@ -49,6 +49,15 @@ else
     echo "SKIP [tokenizer]: avblip_tools/golden_tokenizer.py does not exist yet"
 fi
 
+for name in avblip blip2; do
+    if [ -f "$here/avblip_tools/golden_$name.py" ]; then
+        "$here/golden" "$name" --out "$tmp/$name"
+        compare "$name" strict
+    else
+        echo "SKIP [$name]: avblip_tools/golden_$name.py does not exist yet"
+    fi
+done
+
 if [ "$failed" != 0 ]; then
     echo "check_goldens: FAILED: regenerated goldens differ from the committed ones" >&2
     exit 1
