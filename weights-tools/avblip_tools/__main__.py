@@ -2,8 +2,13 @@
 
   golden opt        [--out DIR] [--only NAME] [--seed NAME=N]   tiny OPT checkpoints + goldens (tests/fixtures/opt)
   golden tokenizer  [--out DIR]                                  tokenizer goldens (tests/fixtures/tokenizer)
-  golden all        [--out-root DIR]                             both, into DIR/opt and DIR/tokenizer
+  golden avblip     [--out DIR] [--only NAME]                    tiny AVBLIP models + videos + goldens (tests/fixtures/avblip)
+  golden blip2      [--out DIR]                                  tiny BLIP-2 checkpoints + goldens (tests/fixtures/blip2)
+  golden all        [--out-root DIR]                             every golden, into DIR/<name>
   scan-seeds opt    --model NAME --from A --to B                 margin check of candidate seeds, writes nothing
+  kitchen           --out DIR [--seed 0] [--videos N] [--preset small|full] | --check | --out DIR --probe
+                                                                 synthetic kitchen benchmark (avblip_tools/kitchen.py)
+  train lm|stage2|sample|check-prefix ...                        training (avblip_tools/train.py; torchrun-ready)
 
 A golden subcommand is a (name, default sub-directory of tests/fixtures, "module:function") entry in GOLDENS; the
 module is imported only when the subcommand runs, so a missing one does not break the others.
@@ -23,6 +28,8 @@ from .paths import FIXTURES_DIR
 GOLDENS: dict[str, tuple[str, str]] = {
     "opt": ("opt", "avblip_tools.golden_opt:write_opt_goldens"),
     "tokenizer": ("tokenizer", "avblip_tools.golden_tokenizer:write_tokenizer_goldens"),
+    "avblip": ("avblip", "avblip_tools.golden_avblip:write_avblip_goldens"),
+    "blip2": ("blip2", "avblip_tools.golden_blip2:write_blip2_goldens"),
 }
 
 
@@ -62,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", action="append", metavar="NAME=N", help="override a model's seed (development only)")
     p = golden_sub.add_parser("tokenizer", help="tokenizer goldens")
     p.add_argument("--out", type=Path, default=FIXTURES_DIR / GOLDENS["tokenizer"][0])
+    for _name, _help in (("avblip", "tiny AVBLIP models, feature videos + goldens"),
+                         ("blip2", "tiny BLIP-2 checkpoints (v5 + v4 layout) + goldens")):
+        p = golden_sub.add_parser(_name, help=_help)
+        p.add_argument("--out", type=Path, default=FIXTURES_DIR / GOLDENS[_name][0])
+        p.add_argument("--only", action="append", help="model name; repeatable (avblip only)")
     p = golden_sub.add_parser("all", help="every golden, into OUT_ROOT/<name>")
     p.add_argument("--out-root", type=Path, default=FIXTURES_DIR)
 
@@ -70,6 +82,18 @@ def main(argv: list[str] | None = None) -> int:
     scan.add_argument("--model", required=True)
     scan.add_argument("--from", dest="start", type=int, default=0)
     scan.add_argument("--to", dest="stop", type=int, default=10, help="exclusive")
+
+    kitchen = commands.add_parser("kitchen", help="synthetic kitchen benchmark (avblip_tools/kitchen.py)")
+    kitchen.add_argument("--out", type=Path, help="output directory (e.g. /work/kitchen-data/small)")
+    kitchen.add_argument("--seed", type=int, default=0)
+    kitchen.add_argument("--videos", type=int, help="number of videos (overrides the preset)")
+    kitchen.add_argument("--preset", choices=["small", "full"], default="small", help="small: 60 videos, full: 600")
+    kitchen.add_argument("--check", action="store_true", help="determinism + grammar self-check and statistics")
+    kitchen.add_argument("--probe", action="store_true", help="linear achievability probe of an existing --out dataset")
+
+    from .train import add_parser as _add_train_parser
+
+    _add_train_parser(commands)
 
     args = parser.parse_args(argv)
 
@@ -84,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"golden tokenizer: module {e.name} does not exist yet", file=sys.stderr)
                     return 2
                 raise
+        elif args.what in ("avblip", "blip2"):
+            kw = {"only": args.only} if args.what == "avblip" and args.only else {}
+            _run_golden(args.what, args.out, **kw)
         else:
             missing = []
             for name, (subdir, _) in GOLDENS.items():
@@ -99,6 +126,16 @@ def main(argv: list[str] | None = None) -> int:
                 print("golden all: incomplete, missing: " + ", ".join(missing), file=sys.stderr)
                 return 2
         return 0
+
+    if args.command == "train":
+        from .train import cli_main as _train_main
+
+        return _train_main(args)
+
+    if args.command == "kitchen":
+        from .kitchen import cli_main
+
+        return cli_main(args)
 
     if args.command == "scan-seeds":
         from .golden_opt import scan_seeds
