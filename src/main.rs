@@ -11,6 +11,7 @@ use avblip_tokenizer::Tokenizer;
 use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
+mod bench;
 mod plan;
 mod quantize;
 mod score;
@@ -77,6 +78,14 @@ enum Command {
     /// (int4 needs in-features divisible by 32). Matrices whose width the group does not divide
     /// are kept as per-channel int8; lookup tables (positions) and vectors stay f32.
     Quantize(quantize::QuantizeArgs),
+    /// Measure load time, prefill/decode tok/s, weight GB/s and peak RSS of an OPT decoder.
+    ///
+    /// Example: avblip bench --shape opt-2.7b --quant int8 --threads 2 --json
+    ///
+    /// Named shapes use random weights written once to the temp dir (--cache-dir) in the chosen
+    /// format; a directory is benchmarked as stored. --json keys: kernel, load_s, prefill_tok_s,
+    /// decode_tok_s, decode_gb_s, peak_rss_bytes, and more.
+    Bench(bench::BenchArgs),
 }
 
 #[derive(Args)]
@@ -148,6 +157,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Plan(a) => pool.install(|| plan::run(&a)),
         Command::Score(a) => score::run(&a),
         Command::Quantize(a) => pool.install(|| quantize::run(&a)),
+        Command::Bench(a) => pool.install(|| bench::run(&a)),
     }
 }
 

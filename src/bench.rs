@@ -1,0 +1,212 @@
+//! `avblip bench`: load time, prefill and decode throughput, effective weight
+//! bandwidth and peak RSS of the OPT decoder, on a real model directory or on
+//! random weights of a named OPT shape.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use avblip_loader::Dtype;
+use avblip_model::generate::{generate, GenerationConfig, Prefix};
+use avblip_model::nn::{QUANT_KEY, SCALES_SUFFIX};
+use avblip_model::OptModel;
+use avblip_tensor::quant::{selected_kernel, QMatrix, QuantScheme};
+use clap::Args;
+use safetensors::tensor::TensorView;
+use serde_json::json;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// opt-125m, opt-1.3b, opt-2.7b (random weights of that shape), or an OPT model directory.
+    #[arg(long, value_name = "SHAPE|DIR")]
+    pub shape: String,
+    /// Weight format for random weights: f32, f16, bf16, int8, int8-gG, int4-gG.
+    #[arg(long, default_value = "f32", value_name = "Q")]
+    pub quant: String,
+    /// Prompt length for the prefill measurement.
+    #[arg(long, default_value_t = 64, value_name = "N")]
+    pub prompt_tokens: usize,
+    /// Tokens decoded for the decode measurement.
+    #[arg(long, default_value_t = 32, value_name = "N")]
+    pub new_tokens: usize,
+    /// Beams for the decode measurement (1 = greedy).
+    #[arg(long, default_value_t = 1, value_name = "K")]
+    pub num_beams: usize,
+    /// Where random checkpoints are written and reused (default: the system temp dir).
+    #[arg(long, value_name = "DIR")]
+    pub cache_dir: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// (hidden, layers, heads, ffn) of the released OPT models (ARCH_SPEC §2.1).
+fn shape_of(name: &str) -> Option<(usize, usize, usize, usize)> {
+    Some(match name {
+        "opt-125m" => (768, 12, 12, 3072),
+        "opt-1.3b" => (2048, 24, 32, 8192),
+        "opt-2.7b" => (2560, 32, 32, 10240),
+        _ => return None,
+    })
+}
+
+/// Deterministic N(0, σ²) samples (xorshift + Box–Muller); speed over quality.
+struct Normal(u64);
+impl Normal {
+    fn uniform(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        ((self.0 >> 40) as f32 + 0.5) / (1u64 << 24) as f32
+    }
+    fn fill(&mut self, out: &mut [f32], std: f32) {
+        for pair in out.chunks_mut(2) {
+            let (u, v) = (self.uniform(), self.uniform());
+            let r = (-2.0 * u.ln()).sqrt() * std;
+            let t = std::f32::consts::TAU * v;
+            pair[0] = r * t.cos();
+            if pair.len() > 1 {
+                pair[1] = r * t.sin();
+            }
+        }
+    }
+}
+
+/// Writes a random OPT checkpoint of `shape` in `scheme` (once; reused after).
+fn random_checkpoint(name: &str, scheme: QuantScheme, cache: &Path) -> Result<PathBuf> {
+    let (h, layers, heads, ffn) = shape_of(name).expect("checked");
+    let dir = cache.join(format!("avblip-bench-{name}-{}", scheme.name()));
+    if dir.join("model.safetensors").is_file() {
+        return Ok(dir);
+    }
+    eprintln!("writing random {name} weights ({scheme}) to {} (once)", dir.display());
+    std::fs::create_dir_all(&dir)?;
+    let vocab = 50272;
+    let config = json!({"model_type": "opt", "vocab_size": vocab, "hidden_size": h, "num_hidden_layers": layers,
+        "num_attention_heads": heads, "ffn_dim": ffn, "max_position_embeddings": 2048, "do_layer_norm_before": true,
+        "word_embed_proj_dim": h, "activation_function": "relu", "bos_token_id": 2, "eos_token_id": 2, "pad_token_id": 1});
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&config)?)?;
+    let mut rng = Normal(0x5eed);
+    let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut meta = HashMap::new();
+    let mut add = |name: String, shape: Vec<usize>, matrix: bool, rng: &mut Normal, fill: Option<f32>| -> Result<()> {
+        let n: usize = shape.iter().product();
+        let mut v = vec![0.0f32; n];
+        match fill {
+            Some(c) => v.fill(c),
+            None => rng.fill(&mut v, 0.02),
+        }
+        if matrix && scheme != QuantScheme::F32 {
+            let q = QMatrix::quantize(&v, shape[0], shape[1], scheme)?;
+            let data = q.data_bytes();
+            let dt = match scheme.data_dtype() {
+                "F16" => Dtype::F16,
+                "BF16" => Dtype::BF16,
+                "I8" => Dtype::I8,
+                _ => Dtype::U8,
+            };
+            let elem = if matches!(dt, Dtype::F16 | Dtype::BF16) { 2 } else { 1 };
+            tensors.push((name.clone(), dt, vec![shape[0], data.len() / shape[0] / elem], data));
+            if let Some(sd) = scheme.scale_dtype() {
+                let s = q.scale_bytes();
+                let (dt, elem) = if sd == "F32" { (Dtype::F32, 4) } else { (Dtype::F16, 2) };
+                tensors.push((format!("{name}{SCALES_SUFFIX}"), dt, vec![shape[0], s.len() / shape[0] / elem], s));
+            }
+            meta.insert(format!("{QUANT_KEY}{name}"), scheme.name());
+        } else {
+            tensors.push((name, Dtype::F32, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect()));
+        }
+        Ok(())
+    };
+    let p = "model.decoder";
+    add(format!("{p}.embed_tokens.weight"), vec![vocab, h], true, &mut rng, None)?;
+    add(format!("{p}.embed_positions.weight"), vec![2050, h], false, &mut rng, None)?;
+    add(format!("{p}.final_layer_norm.weight"), vec![h], false, &mut rng, Some(1.0))?;
+    add(format!("{p}.final_layer_norm.bias"), vec![h], false, &mut rng, Some(0.0))?;
+    for l in 0..layers {
+        let lp = format!("{p}.layers.{l}");
+        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            add(format!("{lp}.self_attn.{proj}.weight"), vec![h, h], true, &mut rng, None)?;
+            add(format!("{lp}.self_attn.{proj}.bias"), vec![h], false, &mut rng, Some(0.0))?;
+        }
+        add(format!("{lp}.fc1.weight"), vec![ffn, h], true, &mut rng, None)?;
+        add(format!("{lp}.fc1.bias"), vec![ffn], false, &mut rng, Some(0.0))?;
+        add(format!("{lp}.fc2.weight"), vec![h, ffn], true, &mut rng, None)?;
+        add(format!("{lp}.fc2.bias"), vec![h], false, &mut rng, Some(0.0))?;
+        for ln in ["self_attn_layer_norm", "final_layer_norm"] {
+            add(format!("{lp}.{ln}.weight"), vec![h], false, &mut rng, Some(1.0))?;
+            add(format!("{lp}.{ln}.bias"), vec![h], false, &mut rng, Some(0.0))?;
+        }
+    }
+    meta.insert("avblip_quant".into(), scheme.name());
+    let views: Vec<(String, TensorView<'_>)> =
+        tensors.iter().map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b)?))).collect::<Result<_>>()?;
+    safetensors::serialize_to_file(views, Some(meta), &dir.join("model.safetensors"))?;
+    Ok(dir)
+}
+
+/// Peak resident set size (VmHWM) in bytes, Linux only.
+fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)
+}
+
+pub fn run(a: &BenchArgs) -> Result<()> {
+    let scheme = QuantScheme::parse(&a.quant)?;
+    let dir = if shape_of(&a.shape).is_some() {
+        let cache = a.cache_dir.clone().unwrap_or_else(std::env::temp_dir);
+        random_checkpoint(&a.shape, scheme, &cache)?
+    } else {
+        let d = PathBuf::from(&a.shape);
+        if !d.is_dir() {
+            bail!("--shape {}: neither opt-125m/opt-1.3b/opt-2.7b nor a model directory", a.shape);
+        }
+        d
+    };
+    let t0 = Instant::now();
+    let (model, _ck) = OptModel::from_dir(&dir).with_context(|| format!("loading {}", dir.display()))?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let ids: Vec<u32> = (0..a.prompt_tokens.max(1)).map(|i| 100 + (i as u32 * 7919) % 40000).collect();
+    // Prefill: one forward over the prompt.
+    let prefix = Prefix::from_ids(&model, &ids)?;
+    let t1 = Instant::now();
+    let mut cache = model.new_cache(1, ids.len());
+    model.forward(&prefix.embeds, 1, ids.len(), &mut cache, false, None)?;
+    let prefill_s = t1.elapsed().as_secs_f64();
+    // Decode: generate (no EOS) from a one-token prompt, minus the one-token prefill.
+    let cfg = GenerationConfig { max_new_tokens: a.new_tokens, num_beams: a.num_beams, eos_token_ids: vec![], ..Default::default() };
+    let one = Prefix::from_ids(&model, &ids[..1])?;
+    let t2 = Instant::now();
+    let out = generate(&model, &one, &cfg, false)?;
+    let decode_s = t2.elapsed().as_secs_f64();
+    let steps = out.ids.len().max(1);
+    let decode_tok_s = steps as f64 / decode_s;
+    let bytes = model.decode_weight_bytes() as f64;
+    let scheme = model.scheme();
+    let kernel = if scheme == QuantScheme::F32 { "faer-f32".to_string() } else { selected_kernel()?.name(scheme).to_string() };
+    let report = json!({
+        "shape": a.shape, "quant": scheme.name(), "kernel": kernel, "threads": rayon::current_num_threads(),
+        "load_s": load_s, "prefill_tokens": ids.len(), "prefill_s": prefill_s, "prefill_tok_s": ids.len() as f64 / prefill_s,
+        "decode_tokens": steps, "num_beams": a.num_beams, "decode_s": decode_s, "decode_tok_s": decode_tok_s,
+        "weight_bytes_per_token": bytes, "decode_gb_s": bytes * decode_tok_s / 1e9,
+        "peak_rss_bytes": peak_rss(),
+    });
+    if a.json {
+        println!("{report}");
+    } else {
+        println!(
+            "{} {} [{kernel}, {} threads]: load {load_s:.2} s, prefill {} tok in {prefill_s:.3} s ({:.1} tok/s), decode {:.2} tok/s ({:.1} GB/s of weights), peak RSS {:.2} GiB",
+            a.shape,
+            scheme,
+            rayon::current_num_threads(),
+            ids.len(),
+            ids.len() as f64 / prefill_s,
+            decode_tok_s,
+            bytes * decode_tok_s / 1e9,
+            peak_rss().unwrap_or(0) as f64 / (1u64 << 30) as f64
+        );
+    }
+    Ok(())
+}
