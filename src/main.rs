@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand};
 use serde_json::json;
 
 mod bench;
+mod eval;
 mod plan;
 mod quantize;
 mod score;
@@ -86,6 +87,15 @@ enum Command {
     /// format; a directory is benchmarked as stored. --json keys: kernel, load_s, prefill_tok_s,
     /// decode_tok_s, decode_gb_s, peak_rss_bytes, and more.
     Bench(bench::BenchArgs),
+    /// The paper's evaluation: plan every clip of a dataset split, score both tasks (BLEU-2,
+    /// METEOR), two-half protocol for choosing the epoch; prints a table like the paper's.
+    ///
+    /// Example: avblip eval --data /work/kitchen-data/full --split test --rows rows.json
+    ///
+    /// The evaluation videos are split into two halves (alternating in split order); for each
+    /// task the checkpoint with the best BLEU-2 + METEOR on one half is scored on the other, and
+    /// the two scores are averaged. Scores are printed ×100.
+    Eval(eval::EvalArgs),
 }
 
 #[derive(Args)]
@@ -158,6 +168,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Score(a) => score::run(&a),
         Command::Quantize(a) => pool.install(|| quantize::run(&a)),
         Command::Bench(a) => pool.install(|| bench::run(&a)),
+        Command::Eval(a) => pool.install(|| eval::run(&a)),
     }
 }
 
