@@ -25,7 +25,7 @@ pub struct PlanArgs {
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
     /// Feature file of the video (one safetensors file, tensors clip.{i}.video/image/audio/subtitle).
-    #[arg(long, value_name = "V.safetensors")]
+    #[arg(long, value_name = "V.safetensors", required_unless_present = "demo")]
     pub video: Option<PathBuf>,
     /// Sidecar JSON (YouCook2 annotation style) with per-clip subtitle/description text.
     #[arg(long, value_name = "V.json")]
@@ -45,6 +45,43 @@ pub struct PlanArgs {
     /// JSON Lines: one object per clip.
     #[arg(long)]
     pub json: bool,
+    /// Also print the sidecar's reference actions/sentence per clip and the video's BLEU-2 and
+    /// METEOR (METEOR when its resources are installed: see `avblip score --help`).
+    #[arg(long)]
+    pub score: bool,
+    /// Plan the shipped demo video with the shipped int8 models (demo/), with references and scores.
+    #[arg(long)]
+    pub demo: bool,
+}
+
+/// The shipped demo: models and a held-out video (see demo/README.md).
+fn demo_dir() -> PathBuf {
+    let here = PathBuf::from("demo");
+    if here.join("README.md").is_file() { here } else { PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("demo") }
+}
+
+/// Fills in the demo's paths (explicit flags win).
+fn apply_demo(a: &PlanArgs) -> Result<PlanArgs> {
+    let d = demo_dir();
+    let video = std::fs::read_dir(d.join("video"))
+        .with_context(|| format!("the demo video folder {} is missing", d.join("video").display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .with_context(|| format!("no .safetensors in {}", d.join("video").display()))?;
+    Ok(PlanArgs {
+        actions_model: a.actions_model.clone().or_else(|| Some(d.join("actions-int8"))),
+        confirm_model: a.confirm_model.clone().or_else(|| Some(d.join("confirm-int8"))),
+        model: None,
+        text: a.text.clone().or_else(|| Some(video.with_extension("json"))),
+        video: a.video.clone().or(Some(video)),
+        context: a.context.clone(),
+        text_sources: a.text_sources.clone(),
+        num_beams: a.num_beams,
+        max_new_tokens: a.max_new_tokens,
+        json: a.json,
+        score: true,
+        demo: false,
+    })
 }
 
 /// One clip's plan, as printed with --json.
@@ -59,6 +96,10 @@ struct ClipPlan {
     actions: Option<Vec<Step>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     confirmation: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reference_actions: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reference_confirmation: Option<String>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     warnings: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -102,6 +143,9 @@ fn run_task(
 }
 
 pub fn run(a: &PlanArgs) -> Result<()> {
+    if a.demo {
+        return run(&apply_demo(a)?);
+    }
     let Some(video_path) = &a.video else { bail!("give --video V.safetensors (the video's feature file)") };
     let (actions_model, confirm_model) = match (&a.model, &a.actions_model, &a.confirm_model) {
         (Some(m), None, None) => {
@@ -156,14 +200,18 @@ pub fn run(a: &PlanArgs) -> Result<()> {
         indicatif::ProgressStyle::with_template("{spinner} planning clip {pos}/{len} {wide_bar} {elapsed}").expect("valid template"),
     );
     let mut failed = 0;
+    let mut plans = Vec::new();
     let stdout = std::io::stdout();
     for c in 0..video.len() {
+        let ann = sidecar.as_ref().and_then(|s| s.annotations.get(c));
         let mut plan = ClipPlan {
             clip: c,
-            segment: sidecar.as_ref().and_then(|s| s.annotations.get(c)?.segment),
+            segment: ann.and_then(|x| x.segment),
             actions_text: None,
             actions: None,
             confirmation: None,
+            reference_actions: ann.filter(|_| a.score).and_then(|x| x.actions.clone()),
+            reference_confirmation: ann.filter(|_| a.score).and_then(|x| x.sentence.clone()),
             warnings: Vec::new(),
             error: None,
         };
@@ -186,10 +234,44 @@ pub fn run(a: &PlanArgs) -> Result<()> {
         }
         bar.suspend(|| print_plan(&mut stdout.lock(), &plan, a.json)).context("writing the plan")?;
         bar.inc(1);
+        plans.push(plan);
     }
     bar.finish_and_clear();
+    if a.score {
+        print_scores(&plans, a.json)?;
+    }
     if failed > 0 {
         bail!("{failed} of {} clips could not be planned (see their \"error\")", video.len());
+    }
+    Ok(())
+}
+
+/// BLEU-2 and METEOR of the video's clips against the sidecar references.
+fn print_scores(plans: &[ClipPlan], json: bool) -> Result<()> {
+    use avblip_eval::meteor::resources::MeteorResources;
+    let meteor = MeteorResources::load(&MeteorResources::locate(None)).ok().map(avblip_eval::meteor::Meteor::new);
+    let mut out = serde_json::Map::new();
+    for (task, hyp, reference) in [
+        ("actions", (|p: &ClipPlan| p.actions_text.clone()) as fn(&ClipPlan) -> Option<String>, (|p: &ClipPlan| p.reference_actions.clone()) as fn(&ClipPlan) -> Option<String>),
+        ("confirmation", |p: &ClipPlan| p.confirmation.clone(), |p: &ClipPlan| p.reference_confirmation.clone()),
+    ] {
+        let pairs: Vec<(String, String, String)> =
+            plans.iter().filter_map(|p| Some((p.clip.to_string(), hyp(p)?, reference(p)?))).collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        let refs: Vec<(String, Vec<String>)> = pairs.iter().map(|(k, _, r)| (k.clone(), vec![r.clone()])).collect();
+        let hyps: Vec<(String, String)> = pairs.iter().map(|(k, h, _)| (k.clone(), h.clone())).collect();
+        let rep = avblip_eval::score_corpus(&refs, &hyps, meteor.as_ref())?;
+        out.insert(format!("{task}_bleu2"), serde_json::json!(rep.bleu[1]));
+        out.insert(format!("{task}_meteor"), serde_json::json!(rep.meteor));
+        if !json {
+            let m = rep.meteor.map_or("n/a (METEOR resources not installed: bash weights-tools/meteor_data.sh)".to_string(), |m| format!("{m:.3}"));
+            println!("video {task}: BLEU-2 {:.3}, METEOR {m}  ({} clips)", rep.bleu[1], pairs.len());
+        }
+    }
+    if json {
+        println!("{}", serde_json::json!({ "video_scores": out }));
     }
     Ok(())
 }
@@ -216,8 +298,14 @@ fn print_plan(out: &mut impl Write, p: &ClipPlan, json: bool) -> std::io::Result
                 writeln!(out, "    {}. {} {}{place}{mark}", i + 1, s.action, s.object)?;
             }
         }
+        if let Some(r) = &p.reference_actions {
+            writeln!(out, "  reference actions: {r}")?;
+        }
         if let Some(c) = &p.confirmation {
             writeln!(out, "  says: \"{c}\"")?;
+        }
+        if let Some(r) = &p.reference_confirmation {
+            writeln!(out, "  reference: \"{r}\"")?;
         }
         for w in &p.warnings {
             writeln!(out, "  warning: {w}")?;
