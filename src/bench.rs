@@ -6,12 +6,12 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use avblip_loader::Dtype;
-use avblip_model::generate::{generate, GenerationConfig, Prefix};
-use avblip_model::nn::{QUANT_KEY, SCALES_SUFFIX};
 use avblip_model::OptModel;
-use avblip_tensor::quant::{selected_kernel, QMatrix, QuantScheme};
+use avblip_model::generate::{GenerationConfig, Prefix, generate};
+use avblip_model::nn::{QUANT_KEY, SCALES_SUFFIX};
+use avblip_tensor::quant::{QMatrix, QuantScheme, selected_kernel};
 use clap::Args;
 use safetensors::tensor::TensorView;
 use serde_json::json;
@@ -140,8 +140,10 @@ fn random_checkpoint(name: &str, scheme: QuantScheme, cache: &Path) -> Result<Pa
         }
     }
     meta.insert("avblip_quant".into(), scheme.name());
-    let views: Vec<(String, TensorView<'_>)> =
-        tensors.iter().map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b)?))).collect::<Result<_>>()?;
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b)?)))
+        .collect::<Result<_>>()?;
     safetensors::serialize_to_file(views, Some(meta), &dir.join("model.safetensors"))?;
     Ok(dir)
 }
@@ -176,7 +178,12 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     model.forward(&prefix.embeds, 1, ids.len(), &mut cache, false, None)?;
     let prefill_s = t1.elapsed().as_secs_f64();
     // Decode: generate (no EOS) from a one-token prompt, minus the one-token prefill.
-    let cfg = GenerationConfig { max_new_tokens: a.new_tokens, num_beams: a.num_beams, eos_token_ids: vec![], ..Default::default() };
+    let cfg = GenerationConfig {
+        max_new_tokens: a.new_tokens,
+        num_beams: a.num_beams,
+        eos_token_ids: vec![],
+        ..Default::default()
+    };
     let one = Prefix::from_ids(&model, &ids[..1])?;
     let t2 = Instant::now();
     let out = generate(&model, &one, &cfg, false)?;
@@ -185,7 +192,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let decode_tok_s = steps as f64 / decode_s;
     let bytes = model.decode_weight_bytes() as f64;
     let scheme = model.scheme();
-    let kernel = if scheme == QuantScheme::F32 { "faer-f32".to_string() } else { selected_kernel()?.name(scheme).to_string() };
+    let kernel =
+        if scheme == QuantScheme::F32 { "faer-f32".to_string() } else { selected_kernel()?.name(scheme).to_string() };
     let report = json!({
         "shape": a.shape, "quant": scheme.name(), "kernel": kernel, "threads": rayon::current_num_threads(),
         "load_s": load_s, "prefill_tokens": ids.len(), "prefill_s": prefill_s, "prefill_tok_s": ids.len() as f64 / prefill_s,

@@ -6,13 +6,13 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
-use avblip_eval::meteor::resources::MeteorResources;
+use anyhow::{Context, Result, bail};
 use avblip_eval::meteor::Meteor;
+use avblip_eval::meteor::resources::MeteorResources;
 use avblip_model::avblip::{AvblipModel, Task, TextSource};
 use avblip_model::context::ContextSpec;
 use avblip_model::features::{Sidecar, VideoFeatures};
-use avblip_model::generate::{generate, GenerationConfig};
+use avblip_model::generate::{GenerationConfig, generate};
 use clap::Args;
 use serde::Deserialize;
 use serde_json::json;
@@ -45,6 +45,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub json: bool,
 }
+
+/// (BLEU-2, METEOR) on half A and on half B.
+type HalfScores = ((f64, f64), (f64, f64));
 
 #[derive(Deserialize)]
 struct Row {
@@ -99,12 +102,19 @@ fn predict(
     };
     let src = sources(&row.text_sources, &model)?;
     let eos = model.opt.config.eos_ids();
-    let cfg = GenerationConfig { max_new_tokens: a.max_new_tokens, num_beams: a.num_beams, eos_token_ids: eos, ..Default::default() };
+    let cfg = GenerationConfig {
+        max_new_tokens: a.max_new_tokens,
+        num_beams: a.num_beams,
+        eos_token_ids: eos,
+        ..Default::default()
+    };
     clips
         .iter()
         .map(|c| {
             let (v, s) = &videos[c.video];
-            let (prefix, _, _) = model.prefix(v, Some(s), c.clip, &spec, &src, task).with_context(|| format!("{} clip {}", c.id, c.clip))?;
+            let (prefix, _, _) = model
+                .prefix(v, Some(s), c.clip, &spec, &src, task)
+                .with_context(|| format!("{} clip {}", c.id, c.clip))?;
             let out = generate(&model.opt, &prefix, &cfg, false)?;
             Ok((c.id.clone(), model.tokenizer.decode(&out.ids, true).trim().to_string()))
         })
@@ -112,7 +122,12 @@ fn predict(
 }
 
 /// BLEU-2 and METEOR of `hyps` on the clips selected by `keep`.
-fn score(refs: &[(String, Vec<String>)], hyps: &[(String, String)], keep: &dyn Fn(usize) -> bool, meteor: Option<&Meteor>) -> Result<(f64, f64)> {
+fn score(
+    refs: &[(String, Vec<String>)],
+    hyps: &[(String, String)],
+    keep: &dyn Fn(usize) -> bool,
+    meteor: Option<&Meteor>,
+) -> Result<(f64, f64)> {
     let r: Vec<_> = refs.iter().enumerate().filter(|(i, _)| keep(*i)).map(|(_, x)| x.clone()).collect();
     let h: Vec<_> = hyps.iter().enumerate().filter(|(i, _)| keep(*i)).map(|(_, x)| x.clone()).collect();
     let rep = avblip_eval::score_corpus(&r, &h, meteor)?;
@@ -122,7 +137,12 @@ fn score(refs: &[(String, Vec<String>)], hyps: &[(String, String)], keep: &dyn F
 pub fn run(a: &EvalArgs) -> Result<()> {
     let splits: Splits = avblip_loader::read_json(&a.data.join("splits.json"))?;
     let Some(ids) = splits.splits.get(&a.split) else {
-        bail!("{}: no split `{}` (have: {:?})", a.data.join("splits.json").display(), a.split, splits.splits.keys().collect::<Vec<_>>())
+        bail!(
+            "{}: no split `{}` (have: {:?})",
+            a.data.join("splits.json").display(),
+            a.split,
+            splits.splits.keys().collect::<Vec<_>>()
+        )
     };
     let rows: Vec<Row> = avblip_loader::read_json(&a.rows)?;
     if rows.is_empty() {
@@ -132,7 +152,10 @@ pub fn run(a: &EvalArgs) -> Result<()> {
         None
     } else {
         let p = MeteorResources::locate(a.meteor_data.as_deref());
-        Some(Meteor::new(MeteorResources::load(&p).with_context(|| format!("METEOR resources {} (see avblip score --help)", p.display()))?))
+        Some(Meteor::new(
+            MeteorResources::load(&p)
+                .with_context(|| format!("METEOR resources {} (see avblip score --help)", p.display()))?,
+        ))
     };
     // Videos and clips; references from the sidecars.
     let first = AvblipModel::from_dir(&rows[0].actions_models[0])?;
@@ -158,18 +181,28 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let mut table = Vec::new();
     for row in &rows {
         let mut cells = Vec::new();
-        for (task, dirs, refs) in [(Task::Actions, &row.actions_models, &act_refs), (Task::Confirmation, &row.confirm_models, &conf_refs)] {
+        for (task, dirs, refs) in
+            [(Task::Actions, &row.actions_models, &act_refs), (Task::Confirmation, &row.confirm_models, &conf_refs)]
+        {
             let mut per_epoch = Vec::new();
             for d in dirs {
                 eprintln!("[{}] {} {}", row.label, task.name(), d.display());
                 let hyps = predict(d, task, row, &videos, &clips, a)?;
-                per_epoch.push((score(refs, &hyps, &half_a, meteor.as_ref())?, score(refs, &hyps, &half_b, meteor.as_ref())?));
+                per_epoch.push((
+                    score(refs, &hyps, &half_a, meteor.as_ref())?,
+                    score(refs, &hyps, &half_b, meteor.as_ref())?,
+                ));
             }
-            let pick = |f: &dyn Fn(&((f64, f64), (f64, f64))) -> (f64, f64)| {
-                per_epoch.iter().map(f).enumerate().fold((0, f64::NEG_INFINITY), |best, (i, (b, m))| {
-                    let s = b + if m.is_nan() { 0.0 } else { m };
-                    if s > best.1 { (i, s) } else { best }
-                }).0
+            let pick = |f: &dyn Fn(&HalfScores) -> (f64, f64)| {
+                per_epoch
+                    .iter()
+                    .map(f)
+                    .enumerate()
+                    .fold((0, f64::NEG_INFINITY), |best, (i, (b, m))| {
+                        let s = b + if m.is_nan() { 0.0 } else { m };
+                        if s > best.1 { (i, s) } else { best }
+                    })
+                    .0
             };
             let on_a = pick(&|e| e.0); // chosen on A, scored on B
             let on_b = pick(&|e| e.1); // chosen on B, scored on A
@@ -182,7 +215,9 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&table)?);
     } else {
-        println!("| model | context | text | action BLEU-2 | action METEOR | confirmation BLEU-2 | confirmation METEOR |");
+        println!(
+            "| model | context | text | action BLEU-2 | action METEOR | confirmation BLEU-2 | confirmation METEOR |"
+        );
         println!("|---|---|---|---|---|---|---|");
         for r in &table {
             let f = |v: &serde_json::Value| v.as_f64().map_or("–".to_string(), |x| format!("{:.1}", 100.0 * x));

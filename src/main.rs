@@ -3,9 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::{bail, Context, Result};
-use avblip_model::generate::{generate, GenerationConfig, Prefix};
+use anyhow::{Context, Result, bail};
 use avblip_model::OptModel;
+use avblip_model::generate::{GenerationConfig, Prefix, generate};
 use avblip_tensor::ThreadPool;
 use avblip_tokenizer::Tokenizer;
 use clap::{Args, Parser, Subcommand};
@@ -216,7 +216,9 @@ fn generate_cmd(a: &GenerateArgs) -> Result<()> {
     match model_type(&a.model)?.as_str() {
         "opt" => {}
         "blip-2" => return blip2_generate(a),
-        "avblip" => bail!("{} is an AVBLIP model: use `avblip plan --model {0} --video V.safetensors`", a.model.display()),
+        "avblip" => {
+            bail!("{} is an AVBLIP model: use `avblip plan --model {0} --video V.safetensors`", a.model.display())
+        }
         other => bail!(
             "{}: unsupported model_type \"{other}\" (supported: opt, blip-2; AVBLIP models run with `avblip plan`)",
             a.model.join("config.json").display()
@@ -225,7 +227,8 @@ fn generate_cmd(a: &GenerateArgs) -> Result<()> {
     if a.features.is_some() {
         bail!("--features is for BLIP-2 models; {} is an OPT model", a.model.display());
     }
-    let (model, _ckpt) = OptModel::from_dir(&a.model).with_context(|| format!("loading model {}", a.model.display()))?;
+    let (model, _ckpt) =
+        OptModel::from_dir(&a.model).with_context(|| format!("loading model {}", a.model.display()))?;
     let tokenizer = match Tokenizer::from_dir(&a.model) {
         Ok(t) => Some(t),
         Err(e) if a.prompt.is_some() => return Err(e).context("--prompt needs the model directory's tokenizer"),
@@ -282,7 +285,8 @@ fn blip2_generate(a: &GenerateArgs) -> Result<()> {
     let Some(fpath) = &a.features else {
         bail!("{} is a BLIP-2 model: give --features F.safetensors with `image_embeds` [S, width]", a.model.display())
     };
-    let model = Blip2Model::from_dir(&a.model).with_context(|| format!("loading BLIP-2 model {}", a.model.display()))?;
+    let model =
+        Blip2Model::from_dir(&a.model).with_context(|| format!("loading BLIP-2 model {}", a.model.display()))?;
     let tokenizer = Tokenizer::from_dir(&a.model).context("BLIP-2 needs the model directory's tokenizer")?;
     let file = avblip_loader::SafetensorsFile::open(fpath)?;
     let info = file.info("image_embeds").with_context(|| format!("{}: no tensor `image_embeds`", fpath.display()))?;
@@ -304,7 +308,12 @@ fn blip2_generate(a: &GenerateArgs) -> Result<()> {
     let (prefix, _) = model.prefix(feats.as_slice(), s, &prompt_ids)?;
     let cfg = gen_config(a, eos_ids(&a.model, &a.eos_token_id, &model.opt.config.eos_ids())?);
     if prefix.len + cfg.max_new_tokens > model.opt.max_positions() {
-        bail!("{} prefix positions + --max-new-tokens {} exceed the model's {} positions", prefix.len, cfg.max_new_tokens, model.opt.max_positions());
+        bail!(
+            "{} prefix positions + --max-new-tokens {} exceed the model's {} positions",
+            prefix.len,
+            cfg.max_new_tokens,
+            model.opt.max_positions()
+        );
     }
     let out = generate(&model.opt, &prefix, &cfg, false)?;
     print_generated(&out.ids, Some(&tokenizer), a.json);

@@ -4,12 +4,12 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
-use avblip_model::actions::{parse_actions, Step};
+use anyhow::{Context, Result, bail};
+use avblip_model::actions::{Step, parse_actions};
 use avblip_model::avblip::{AvblipModel, Task, TextSource};
 use avblip_model::context::ContextSpec;
 use avblip_model::features::{Sidecar, VideoFeatures};
-use avblip_model::generate::{generate, GenerationConfig};
+use avblip_model::generate::{GenerationConfig, generate};
 use clap::Args;
 use serde::Serialize;
 
@@ -114,30 +114,43 @@ fn parse_sources(s: &str) -> Result<Vec<TextSource>> {
         .map(|t| match t.trim() {
             "subtitle" => Ok(TextSource::Subtitle),
             "description" => Ok(TextSource::Description),
-            other => bail!("--text-sources: unknown source `{other}` (use none, subtitle, description or subtitle,description)"),
+            other => bail!(
+                "--text-sources: unknown source `{other}` (use none, subtitle, description or subtitle,description)"
+            ),
         })
         .collect()
 }
 
+/// What one model needs to plan a clip.
+struct Job<'a> {
+    model: &'a AvblipModel,
+    spec: &'a ContextSpec,
+    sources: &'a [TextSource],
+    task: Task,
+}
+
 /// Generates one task's text for clip `c`.
 fn run_task(
-    model: &AvblipModel,
+    job: &Job<'_>,
     video: &VideoFeatures,
     sidecar: Option<&Sidecar>,
     c: usize,
-    spec: &ContextSpec,
-    sources: &[TextSource],
-    task: Task,
     a: &PlanArgs,
     warnings: &mut Vec<String>,
 ) -> Result<String> {
-    let (prefix, _stages, w) = model.prefix(video, sidecar, c, spec, sources, task)?;
+    let model = job.model;
+    let (prefix, _stages, w) = model.prefix(video, sidecar, c, job.spec, job.sources, job.task)?;
     warnings.extend(w);
     let mut eos = model.opt.config.eos_ids();
     if eos.is_empty() {
         eos = model.tokenizer.token_to_id("Ċ").into_iter().collect();
     }
-    let cfg = GenerationConfig { max_new_tokens: a.max_new_tokens, num_beams: a.num_beams, eos_token_ids: eos, ..Default::default() };
+    let cfg = GenerationConfig {
+        max_new_tokens: a.max_new_tokens,
+        num_beams: a.num_beams,
+        eos_token_ids: eos,
+        ..Default::default()
+    };
     let out = generate(&model.opt, &prefix, &cfg, false)?;
     Ok(model.tokenizer.decode(&out.ids, true).trim().to_string())
 }
@@ -173,13 +186,22 @@ pub fn run(a: &PlanArgs) -> Result<()> {
     if let Some(cm) = &confirm_model
         && cm.config.modalities != actions_model.config.modalities
     {
-        bail!("the two models expect different feature widths ({:?} vs {:?})", actions_model.config.modalities, cm.config.modalities);
+        bail!(
+            "the two models expect different feature widths ({:?} vs {:?})",
+            actions_model.config.modalities,
+            cm.config.modalities
+        );
     }
     if let Some(s) = &sidecar
         && !s.annotations.is_empty()
         && s.annotations.len() != video.len()
     {
-        eprintln!("warning: {} has {} annotations for {} clips", a.text.as_ref().expect("set").display(), s.annotations.len(), video.len());
+        eprintln!(
+            "warning: {} has {} annotations for {} clips",
+            a.text.as_ref().expect("set").display(),
+            s.annotations.len(),
+            video.len()
+        );
     }
     let specs: Vec<ContextSpec> = [&actions_model, confirm]
         .iter()
@@ -195,9 +217,14 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             None => Ok(m.config.text_conditioning.sources.clone()),
         })
         .collect::<Result<_>>()?;
-    let bar = if video.len() > 1 { indicatif::ProgressBar::new(video.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    let bar = if video.len() > 1 {
+        indicatif::ProgressBar::new(video.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} planning clip {pos}/{len} {wide_bar} {elapsed}").expect("valid template"),
+        indicatif::ProgressStyle::with_template("{spinner} planning clip {pos}/{len} {wide_bar} {elapsed}")
+            .expect("valid template"),
     );
     let mut failed = 0;
     let mut plans = Vec::new();
@@ -216,11 +243,12 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             error: None,
         };
         let sc = sidecar.as_ref();
-        let result = run_task(&actions_model, &video, sc, c, &specs[0], &sources[0], Task::Actions, a, &mut plan.warnings)
-            .and_then(|acts| {
-                let conf = run_task(confirm, &video, sc, c, &specs[1], &sources[1], Task::Confirmation, a, &mut plan.warnings)?;
-                Ok((acts, conf))
-            });
+        let act_job = Job { model: &actions_model, spec: &specs[0], sources: &sources[0], task: Task::Actions };
+        let conf_job = Job { model: confirm, spec: &specs[1], sources: &sources[1], task: Task::Confirmation };
+        let result = run_task(&act_job, &video, sc, c, a, &mut plan.warnings).and_then(|acts| {
+            let conf = run_task(&conf_job, &video, sc, c, a, &mut plan.warnings)?;
+            Ok((acts, conf))
+        });
         match result {
             Ok((acts, conf)) => {
                 plan.actions = Some(parse_actions(&acts));
@@ -252,7 +280,11 @@ fn print_scores(plans: &[ClipPlan], json: bool) -> Result<()> {
     let meteor = MeteorResources::load(&MeteorResources::locate(None)).ok().map(avblip_eval::meteor::Meteor::new);
     let mut out = serde_json::Map::new();
     for (task, hyp, reference) in [
-        ("actions", (|p: &ClipPlan| p.actions_text.clone()) as fn(&ClipPlan) -> Option<String>, (|p: &ClipPlan| p.reference_actions.clone()) as fn(&ClipPlan) -> Option<String>),
+        (
+            "actions",
+            (|p: &ClipPlan| p.actions_text.clone()) as fn(&ClipPlan) -> Option<String>,
+            (|p: &ClipPlan| p.reference_actions.clone()) as fn(&ClipPlan) -> Option<String>,
+        ),
         ("confirmation", |p: &ClipPlan| p.confirmation.clone(), |p: &ClipPlan| p.reference_confirmation.clone()),
     ] {
         let pairs: Vec<(String, String, String)> =
@@ -266,7 +298,11 @@ fn print_scores(plans: &[ClipPlan], json: bool) -> Result<()> {
         out.insert(format!("{task}_bleu2"), serde_json::json!(rep.bleu[1]));
         out.insert(format!("{task}_meteor"), serde_json::json!(rep.meteor));
         if !json {
-            let m = rep.meteor.map_or("n/a (METEOR resources not installed: bash weights-tools/meteor_data.sh)".to_string(), |m| format!("{m:.3}"));
+            let m = rep
+                .meteor
+                .map_or("n/a (METEOR resources not installed: bash weights-tools/meteor_data.sh)".to_string(), |m| {
+                    format!("{m:.3}")
+                });
             println!("video {task}: BLEU-2 {:.3}, METEOR {m}  ({} clips)", rep.bleu[1], pairs.len());
         }
     }

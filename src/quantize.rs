@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use avblip_loader::{Checkpoint, Dtype};
 use avblip_model::nn::{QUANT_KEY, SCALES_SUFFIX};
 use avblip_tensor::quant::{QMatrix, QuantScheme};
@@ -88,7 +88,8 @@ pub fn run(a: &QuantizeArgs) -> Result<()> {
             fallback += 1;
             QuantScheme::Int8 { group: 0 }
         };
-        let q = QMatrix::quantize(w.as_slice(), n, k, s).with_context(|| format!("quantizing `{name}` [{n}, {k}] to {s}"))?;
+        let q = QMatrix::quantize(w.as_slice(), n, k, s)
+            .with_context(|| format!("quantizing `{name}` [{n}, {k}] to {s}"))?;
         let data = q.data_bytes();
         let cols = data.len() / n.max(1) / if matches!(s, QuantScheme::F16 | QuantScheme::BF16) { 2 } else { 1 };
         after += data.len();
@@ -110,10 +111,15 @@ pub fn run(a: &QuantizeArgs) -> Result<()> {
         .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b).with_context(|| format!("tensor {n}"))?)))
         .collect::<Result<_>>()?;
     let out_file = a.out.join("model.safetensors");
-    safetensors::serialize_to_file(views, Some(meta), &out_file).with_context(|| format!("writing {}", out_file.display()))?;
+    safetensors::serialize_to_file(views, Some(meta), &out_file)
+        .with_context(|| format!("writing {}", out_file.display()))?;
     eprintln!(
         "quantized {packed} matrices to {scheme}{}: {:.1} MB -> {:.1} MB, written to {}",
-        if fallback > 0 { format!(" ({fallback} with k not divisible by the group kept as int8 per-channel)") } else { String::new() },
+        if fallback > 0 {
+            format!(" ({fallback} with k not divisible by the group kept as int8 per-channel)")
+        } else {
+            String::new()
+        },
         before as f64 / 1e6,
         after as f64 / 1e6,
         out_file.display()

@@ -54,20 +54,14 @@ fn read_text(path: &Path) -> Result<String> {
 /// `{id: [reference strings]}` in file order (coco's dict order reaches the PTB tokenizer).
 fn read_refs(path: &Path) -> Result<Vec<(String, Vec<String>)>> {
     avblip_eval::io::parse_refs(&read_text(path)?).map_err(|e| {
-        anyhow::anyhow!(
-            "malformed references file {} (want {{id: [reference strings]}}): {e}",
-            path.display()
-        )
+        anyhow::anyhow!("malformed references file {} (want {{id: [reference strings]}}): {e}", path.display())
     })
 }
 
 /// `{id: hypothesis string}` in file order.
 fn read_hyps(path: &Path) -> Result<Vec<(String, String)>> {
     avblip_eval::io::parse_hyps(&read_text(path)?).map_err(|e| {
-        anyhow::anyhow!(
-            "malformed hypotheses file {} (want {{id: hypothesis string}}): {e}",
-            path.display()
-        )
+        anyhow::anyhow!("malformed hypotheses file {} (want {{id: hypothesis string}}): {e}", path.display())
     })
 }
 
@@ -92,11 +86,8 @@ pub fn run(args: &ScoreArgs) -> Result<()> {
     };
     let report = avblip_eval::score_corpus(&refs, &hyps, meteor.as_ref())?;
     if args.json {
-        let segments: serde_json::Map<String, Value> = report
-            .segments
-            .iter()
-            .map(|(k, s)| (k.clone(), json!({"bleu2": s.bleu[1], "meteor": s.meteor})))
-            .collect();
+        let segments: serde_json::Map<String, Value> =
+            report.segments.iter().map(|(k, s)| (k.clone(), json!({"bleu2": s.bleu[1], "meteor": s.meteor}))).collect();
         let out = json!({"bleu": report.bleu, "meteor": report.meteor, "segments": segments});
         println!("{}", serde_json::to_string(&out)?);
     } else {

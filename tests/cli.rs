@@ -3,10 +3,10 @@
 
 mod common;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use common::{fixture, Golden};
+use common::{Golden, fixture};
 
 fn avblip(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_avblip")).args(args).env("AVBLIP_NUM_THREADS", "2").output().expect("run avblip")
@@ -15,7 +15,8 @@ fn avblip(args: &[&str]) -> Output {
 fn ok_json(args: &[&str]) -> serde_json::Value {
     let out = avblip(args);
     assert!(out.status.success(), "avblip {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
 }
 
 fn err(args: &[&str]) -> String {
@@ -24,7 +25,7 @@ fn err(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-fn path(p: &PathBuf) -> &str {
+fn path(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
@@ -43,7 +44,8 @@ fn tmpdir(name: &str) -> PathBuf {
 fn tokenize_adds_bos_only_when_the_config_says_so() {
     let cases: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixture("tokenizer/cases.json")).unwrap()).unwrap();
-    let case = cases["cases"].as_array().unwrap().iter().find(|c| c["text"].as_str().is_some_and(|t| t.len() > 10)).unwrap();
+    let case =
+        cases["cases"].as_array().unwrap().iter().find(|c| c["text"].as_str().is_some_and(|t| t.len() > 10)).unwrap();
     let text = case["text"].as_str().unwrap();
     let want: Vec<u32> = case["ids"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect();
     for dir in ["tokenizer/opt-fast", "tokenizer/opt-slow", "opt/tiny-preln", "opt/tiny-postln"] {
@@ -62,16 +64,44 @@ fn generate_json_matches_the_hf_goldens() {
         let model = fixture(&format!("opt/{name}"));
         let prompt: Vec<String> = g.ids("p1.input_ids").iter().map(u32::to_string).collect();
         let prompt = prompt.join(",");
-        let v = ok_json(&["generate", "--model", path(&model), "--prompt-ids", &prompt, "--max-new-tokens", "16", "--json"]);
+        let v = ok_json(&[
+            "generate",
+            "--model",
+            path(&model),
+            "--prompt-ids",
+            &prompt,
+            "--max-new-tokens",
+            "16",
+            "--json",
+        ]);
         assert_eq!(ids(&v), g.ids("p1.greedy.ids"), "{name} greedy");
         assert!(v["text"].is_string());
         let v = ok_json(&[
-            "generate", "--model", path(&model), "--prompt-ids", &prompt, "--max-new-tokens", "12", "--num-beams", "4", "--json",
-            "--threads", "1",
+            "generate",
+            "--model",
+            path(&model),
+            "--prompt-ids",
+            &prompt,
+            "--max-new-tokens",
+            "12",
+            "--num-beams",
+            "4",
+            "--json",
+            "--threads",
+            "1",
         ]);
         assert_eq!(ids(&v), g.ids("p1.beam4.ids"), "{name} beam");
         // The same prompt as text goes through the model directory's tokenizer.
-        let v = ok_json(&["generate", "--model", path(&model), "--prompt", "Cut the tomato.", "--max-new-tokens", "16", "--json"]);
+        let v = ok_json(&[
+            "generate",
+            "--model",
+            path(&model),
+            "--prompt",
+            "Cut the tomato.",
+            "--max-new-tokens",
+            "16",
+            "--json",
+        ]);
         assert_eq!(ids(&v), g.ids("p1.greedy.ids"), "{name} greedy from text");
     }
 }
@@ -149,7 +179,14 @@ fn score_reproduces_the_coco_caption_worked_example() {
     std::fs::write(&r, spec["refs"].to_string()).unwrap();
     std::fs::write(&h, spec["hyps"].to_string()).unwrap();
     let v = ok_json(&[
-        "score", "--refs", path(&r), "--hyps", path(&h), "--json", "--meteor-data", "crates/eval/tests/fixtures/meteor-en.subset.v1.gz",
+        "score",
+        "--refs",
+        path(&r),
+        "--hyps",
+        path(&h),
+        "--json",
+        "--meteor-data",
+        "crates/eval/tests/fixtures/meteor-en.subset.v1.gz",
     ]);
     assert_eq!(v["bleu"][1].as_f64().unwrap(), 0.5349097626152762);
     assert!((v["meteor"].as_f64().unwrap() - 0.38182538731443644).abs() < 1e-12, "{v}");

@@ -11,9 +11,9 @@ use std::collections::BTreeMap;
 use avblip_model::avblip::{AvblipModel, Task, TextSource};
 use avblip_model::context::ContextSpec;
 use avblip_model::features::{Sidecar, VideoFeatures};
-use avblip_model::generate::{generate, GenerationConfig};
+use avblip_model::generate::{GenerationConfig, generate};
 use avblip_tensor::ThreadPool;
-use common::{assert_close, fixture, Golden};
+use common::{Golden, assert_close, fixture};
 
 const MODELS: &[&str] = &["avblip-ctx-text", "avblip-base", "avblip-multitask"];
 
@@ -72,7 +72,8 @@ fn videos(model: &AvblipModel) -> BTreeMap<String, (VideoFeatures, Sidecar)> {
     ["v1", "v2", "v7"]
         .iter()
         .map(|v| {
-            let f = VideoFeatures::open(&fixture(&format!("avblip/videos/{v}.safetensors")), &model.config.modalities).unwrap();
+            let f = VideoFeatures::open(&fixture(&format!("avblip/videos/{v}.safetensors")), &model.config.modalities)
+                .unwrap();
             let s = Sidecar::open(&fixture(&format!("avblip/videos/{v}.json"))).unwrap();
             (v.to_string(), (f, s))
         })
@@ -83,7 +84,8 @@ fn videos(model: &AvblipModel) -> BTreeMap<String, (VideoFeatures, Sidecar)> {
 fn tokens_match_the_pytorch_reference() {
     let pool = ThreadPool::new(2).unwrap();
     for name in MODELS {
-        let model = AvblipModel::from_dir(&fixture(&format!("avblip/{name}"))).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let model =
+            AvblipModel::from_dir(&fixture(&format!("avblip/{name}"))).unwrap_or_else(|e| panic!("{name}: {e}"));
         let g = Golden::open(&format!("avblip/{name}.golden.safetensors"));
         let vids = videos(&model);
         let eos = model.opt.config.eos_ids();
@@ -91,9 +93,15 @@ fn tokens_match_the_pytorch_reference() {
         let mut failures = Vec::new();
         for (base, c) in cases(&g) {
             let (video, sidecar) = &vids[&c.video];
-            let (prefix, _, _) = model.prefix(video, Some(sidecar), c.clip, &c.spec, &sources(&c.text), task(&c.task)).unwrap();
+            let (prefix, _, _) =
+                model.prefix(video, Some(sidecar), c.clip, &c.spec, &sources(&c.text), task(&c.task)).unwrap();
             for (variant, max_new, beams) in [("greedy", 12, 1), ("beam4", 10, 4)] {
-                let cfg = GenerationConfig { max_new_tokens: max_new, num_beams: beams, eos_token_ids: eos.clone(), ..Default::default() };
+                let cfg = GenerationConfig {
+                    max_new_tokens: max_new,
+                    num_beams: beams,
+                    eos_token_ids: eos.clone(),
+                    ..Default::default()
+                };
                 let got = pool.install(|| generate(&model.opt, &prefix, &cfg, false)).unwrap().ids;
                 let want = g.ids(&format!("{base}.{variant}.ids"));
                 if got != want {
@@ -119,7 +127,8 @@ fn stages_match_the_pytorch_reference() {
                 continue;
             }
             let (video, sidecar) = &vids[&c.video];
-            let (prefix, st, _) = model.prefix(video, Some(sidecar), c.clip, &c.spec, &sources(&c.text), task(&c.task)).unwrap();
+            let (prefix, st, _) =
+                model.prefix(video, Some(sidecar), c.clip, &c.spec, &sources(&c.text), task(&c.task)).unwrap();
             let check = |stage: &str, got: &[f32]| {
                 let key = format!("{base}.stage.{stage}");
                 assert_close(got, &g.f32(&key), 1e-4, 1e-4, &key);
@@ -131,7 +140,11 @@ fn stages_match_the_pytorch_reference() {
                 check("context_qformer_out", &st.context_qformer_out);
                 check("fusion_out", &st.fusion_out);
                 let offsets: Vec<i64> = g.file.i64(&format!("{base}.context_offsets")).unwrap().unwrap();
-                assert_eq!(st.context_clips.iter().map(|&(_, o)| o).collect::<Vec<_>>(), offsets, "{base} context offsets");
+                assert_eq!(
+                    st.context_clips.iter().map(|&(_, o)| o).collect::<Vec<_>>(),
+                    offsets,
+                    "{base} context offsets"
+                );
             }
             check("projected", &st.projected);
             check("prefix", &prefix.embeds);

@@ -9,9 +9,9 @@ use std::process::Command;
 
 use avblip_loader::SafetensorsFile;
 use avblip_model::blip2::Blip2Model;
-use avblip_model::generate::{generate, GenerationConfig};
+use avblip_model::generate::{GenerationConfig, generate};
 use avblip_tensor::ThreadPool;
-use common::{assert_close, fixture, Golden};
+use common::{Golden, assert_close, fixture};
 
 const LENGTHS: &[usize] = &[1, 2, 5, 17, 33, 40];
 
@@ -25,7 +25,8 @@ fn qformer_projection_and_tokens_match_hf() {
     let g = Golden::open("blip2/tiny-blip2.golden.safetensors");
     let pool = ThreadPool::new(2).unwrap();
     for layout in ["tiny-blip2-v5", "tiny-blip2-v4"] {
-        let model = Blip2Model::from_dir(&fixture(&format!("blip2/{layout}"))).unwrap_or_else(|e| panic!("{layout}: {e}"));
+        let model =
+            Blip2Model::from_dir(&fixture(&format!("blip2/{layout}"))).unwrap_or_else(|e| panic!("{layout}: {e}"));
         let eos = vec![50118];
         for &s in LENGTHS {
             let feats = features(s);
@@ -34,10 +35,27 @@ fn qformer_projection_and_tokens_match_hf() {
                 let mut ids = vec![model.opt.config.bos_token_id];
                 ids.extend(g.ids(&format!("{base}.prompt_ids")));
                 let (prefix, st) = model.prefix(&feats, s, &ids).unwrap();
-                assert_close(&st.qformer_out, &g.f32(&format!("{base}.qformer_out")), 1e-4, 1e-4, &format!("{layout} {base} qformer"));
-                assert_close(&st.projected, &g.f32(&format!("{base}.projected")), 1e-4, 1e-4, &format!("{layout} {base} projected"));
+                assert_close(
+                    &st.qformer_out,
+                    &g.f32(&format!("{base}.qformer_out")),
+                    1e-4,
+                    1e-4,
+                    &format!("{layout} {base} qformer"),
+                );
+                assert_close(
+                    &st.projected,
+                    &g.f32(&format!("{base}.projected")),
+                    1e-4,
+                    1e-4,
+                    &format!("{layout} {base} projected"),
+                );
                 for (variant, max_new, beams) in [("greedy", 10, 1), ("beam4", 8, 4)] {
-                    let cfg = GenerationConfig { max_new_tokens: max_new, num_beams: beams, eos_token_ids: eos.clone(), ..Default::default() };
+                    let cfg = GenerationConfig {
+                        max_new_tokens: max_new,
+                        num_beams: beams,
+                        eos_token_ids: eos.clone(),
+                        ..Default::default()
+                    };
                     let got = pool.install(|| generate(&model.opt, &prefix, &cfg, false)).unwrap().ids;
                     assert_eq!(got, g.ids(&format!("{base}.{variant}.ids")), "{layout} {base} {variant}");
                 }

@@ -5,10 +5,10 @@
 
 mod common;
 
-use avblip_model::generate::{generate, GenerationConfig, Prefix};
 use avblip_model::OptModel;
+use avblip_model::generate::{GenerationConfig, Prefix, generate};
 use avblip_tensor::ThreadPool;
-use common::{assert_close, fixture, Golden};
+use common::{Golden, assert_close, fixture};
 
 const MODELS: &[&str] = &["tiny-preln", "tiny-postln"];
 

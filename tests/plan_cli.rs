@@ -5,18 +5,18 @@
 mod common;
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use avblip_loader::SafetensorsFile;
-use common::{fixture, Golden};
+use common::{Golden, fixture};
 use safetensors::tensor::TensorView;
 
 fn avblip(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_avblip")).args(args).output().expect("run avblip")
 }
 
-fn s(p: &PathBuf) -> &str {
+fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
@@ -35,8 +35,10 @@ fn edited_video(name: &str, edit: impl Fn(&mut Vec<(String, Vec<usize>, Vec<f32>
     edit(&mut tensors);
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
         tensors.into_iter().map(|(n, sh, v)| (n, sh, v.iter().flat_map(|x| x.to_le_bytes()).collect())).collect();
-    let views: Vec<(String, TensorView<'_>)> =
-        bytes.iter().map(|(n, sh, b)| (n.clone(), TensorView::new(safetensors::Dtype::F32, sh.clone(), b).unwrap())).collect();
+    let views: Vec<(String, TensorView<'_>)> = bytes
+        .iter()
+        .map(|(n, sh, b)| (n.clone(), TensorView::new(safetensors::Dtype::F32, sh.clone(), b).unwrap()))
+        .collect();
     let meta: HashMap<String, String> = src.metadata().clone().into_iter().collect();
     let out = std::env::temp_dir().join(format!("avblip-plan-{}-{name}.safetensors", std::process::id()));
     safetensors::serialize_to_file(views, Some(meta), &out).unwrap();
@@ -48,9 +50,21 @@ fn plan_json_lines_match_the_reference_tokens() {
     let g = Golden::open("avblip/avblip-multitask.golden.safetensors");
     let model = fixture("avblip/avblip-multitask");
     let out = avblip(&[
-        "plan", "--model", s(&model), "--video", s(&fixture("avblip/videos/v7.safetensors")), "--text",
-        s(&fixture("avblip/videos/v7.json")), "--context=-2,-1,0,+1,+2", "--text-sources", "subtitle,description",
-        "--num-beams", "4", "--max-new-tokens", "10", "--json",
+        "plan",
+        "--model",
+        s(&model),
+        "--video",
+        s(&fixture("avblip/videos/v7.safetensors")),
+        "--text",
+        s(&fixture("avblip/videos/v7.json")),
+        "--context=-2,-1,0,+1,+2",
+        "--text-sources",
+        "subtitle,description",
+        "--num-beams",
+        "4",
+        "--max-new-tokens",
+        "10",
+        "--json",
     ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let plans = lines(&out);
@@ -70,9 +84,20 @@ fn plan_json_lines_match_the_reference_tokens() {
 #[test]
 fn two_separate_models_plan_too() {
     let out = avblip(&[
-        "plan", "--actions-model", s(&fixture("avblip/avblip-ctx-text")), "--confirm-model",
-        s(&fixture("avblip/avblip-multitask")), "--video", s(&fixture("avblip/videos/v2.safetensors")), "--text",
-        s(&fixture("avblip/videos/v2.json")), "--json", "--num-beams", "2", "--max-new-tokens", "5",
+        "plan",
+        "--actions-model",
+        s(&fixture("avblip/avblip-ctx-text")),
+        "--confirm-model",
+        s(&fixture("avblip/avblip-multitask")),
+        "--video",
+        s(&fixture("avblip/videos/v2.safetensors")),
+        "--text",
+        s(&fixture("avblip/videos/v2.json")),
+        "--json",
+        "--num-beams",
+        "2",
+        "--max-new-tokens",
+        "5",
     ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(lines(&out).len(), 2);
@@ -80,7 +105,18 @@ fn two_separate_models_plan_too() {
 
 fn bad_clip_case(name: &str, edit: impl Fn(&mut Vec<(String, Vec<usize>, Vec<f32>)>), expect: &[&str]) {
     let video = edited_video(name, edit);
-    let out = avblip(&["plan", "--model", s(&fixture("avblip/avblip-multitask")), "--video", s(&video), "--json", "--max-new-tokens", "4", "--num-beams", "1"]);
+    let out = avblip(&[
+        "plan",
+        "--model",
+        s(&fixture("avblip/avblip-multitask")),
+        "--video",
+        s(&video),
+        "--json",
+        "--max-new-tokens",
+        "4",
+        "--num-beams",
+        "1",
+    ]);
     assert!(!out.status.success(), "{name}: a bad clip must give a non-zero exit");
     let plans = lines(&out);
     assert_eq!(plans.len(), 7, "{name}: every clip gets a line");
@@ -111,8 +147,16 @@ fn wrong_feature_width_is_reported_by_clip_and_tensor() {
 
 #[test]
 fn nan_and_inf_features_are_reported() {
-    bad_clip_case("nan", |t| t.iter_mut().find(|(n, _, _)| n == "clip.3.video").unwrap().2[5] = f32::NAN, &["clip 3", "clip.3.video", "non-finite"]);
-    bad_clip_case("inf", |t| t.iter_mut().find(|(n, _, _)| n == "clip.3.image").unwrap().2[0] = f32::INFINITY, &["clip.3.image", "non-finite"]);
+    bad_clip_case(
+        "nan",
+        |t| t.iter_mut().find(|(n, _, _)| n == "clip.3.video").unwrap().2[5] = f32::NAN,
+        &["clip 3", "clip.3.video", "non-finite"],
+    );
+    bad_clip_case(
+        "inf",
+        |t| t.iter_mut().find(|(n, _, _)| n == "clip.3.image").unwrap().2[0] = f32::INFINITY,
+        &["clip.3.image", "non-finite"],
+    );
 }
 
 #[test]
@@ -132,7 +176,8 @@ fn zero_frames_are_reported() {
 #[test]
 fn bad_context_spec_and_mismatched_model() {
     let video = fixture("avblip/videos/v1.safetensors");
-    let out = avblip(&["plan", "--model", s(&fixture("avblip/avblip-multitask")), "--video", s(&video), "--context=0,-1"]);
+    let out =
+        avblip(&["plan", "--model", s(&fixture("avblip/avblip-multitask")), "--video", s(&video), "--context=0,-1"]);
     let m = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && m.contains("invalid context spec \"0,-1\"") && m.contains("must increase"), "{m}");
     // A single-task model cannot serve the other task.
@@ -141,8 +186,15 @@ fn bad_context_spec_and_mismatched_model() {
     assert!(!out.status.success() && m.contains("trained for `confirmation`"), "{m}");
     // A baseline model cannot run a context spec: reported per clip.
     let out = avblip(&[
-        "plan", "--actions-model", s(&fixture("avblip/avblip-ctx-text")), "--confirm-model", s(&fixture("avblip/avblip-base")),
-        "--video", s(&video), "--context=-1,0", "--json",
+        "plan",
+        "--actions-model",
+        s(&fixture("avblip/avblip-ctx-text")),
+        "--confirm-model",
+        s(&fixture("avblip/avblip-base")),
+        "--video",
+        s(&video),
+        "--context=-1,0",
+        "--json",
     ]);
     assert!(!out.status.success());
     let m = String::from_utf8_lossy(&out.stdout);

@@ -8,13 +8,17 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use avblip_model::generate::Prefix;
 use avblip_model::OptModel;
+use avblip_model::generate::Prefix;
 use avblip_tensor::ThreadPool;
-use common::{fixture, Golden};
+use common::{Golden, fixture};
 
 fn quantize(model: &Path, to: &str) -> PathBuf {
-    let out = std::env::temp_dir().join(format!("avblip-quant-{}-{}-{to}", std::process::id(), model.file_name().unwrap().to_string_lossy()));
+    let out = std::env::temp_dir().join(format!(
+        "avblip-quant-{}-{}-{to}",
+        std::process::id(),
+        model.file_name().unwrap().to_string_lossy()
+    ));
     let _ = std::fs::remove_dir_all(&out);
     let st = Command::new(env!("CARGO_BIN_EXE_avblip"))
         .args(["quantize", "--model", model.to_str().unwrap(), "--to", to, "--out", out.to_str().unwrap()])
@@ -51,11 +55,13 @@ fn each_format_stays_close_to_f32() {
     // rounding than trained models: the bounds are per format and loose, and
     // guard against regressions (a broken kernel or layout drops agreement
     // to chance, ~0).
-    let formats = [("f16", 1.0, 2e-3), ("bf16", 0.9, 0.06), ("int8", 0.85, 0.1), ("int8-g16", 0.8, 0.12), ("int4-g32", 0.3, 0.6)];
+    let formats =
+        [("f16", 1.0, 2e-3), ("bf16", 0.9, 0.06), ("int8", 0.85, 0.1), ("int8-g16", 0.8, 0.12), ("int4-g32", 0.3, 0.6)];
     for name in ["tiny-preln", "tiny-postln"] {
         let dir = fixture(&format!("opt/{name}"));
         let g = Golden::open(&format!("opt/{name}.golden.safetensors"));
-        let prompts: Vec<Vec<u32>> = (0..g.usizes("prompts.count")[0]).map(|i| g.ids(&format!("p{i}.input_ids"))).collect();
+        let prompts: Vec<Vec<u32>> =
+            (0..g.usizes("prompts.count")[0]).map(|i| g.ids(&format!("p{i}.input_ids"))).collect();
         let (base, _) = OptModel::from_dir(&dir).unwrap();
         let want = logits(&base, &prompts);
         let v = base.vocab_size();
@@ -77,7 +83,9 @@ fn each_format_stays_close_to_f32() {
             }
             let rate = agree as f64 / total as f64;
             let rel = max_d / max_abs;
-            println!("{name} {fmt}: top-1 agreement {agree}/{total} = {rate:.3}, max |Δlogit| {max_d:.4} ({rel:.2e} of max |logit| {max_abs:.1})");
+            println!(
+                "{name} {fmt}: top-1 agreement {agree}/{total} = {rate:.3}, max |Δlogit| {max_d:.4} ({rel:.2e} of max |logit| {max_abs:.1})"
+            );
             assert!(rate >= min_agree, "{name} {fmt}: top-1 agreement {rate:.3} < {min_agree}");
             assert!(rel <= max_rel, "{name} {fmt}: relative max |Δlogit| {rel:.2e} > {max_rel:e}");
             let _ = std::fs::remove_dir_all(&qdir);

@@ -30,7 +30,13 @@ impl Golden {
         self.file.info(name).unwrap_or_else(|| panic!("golden tensor {name} missing")).shape.clone()
     }
     pub fn ids(&self, name: &str) -> Vec<u32> {
-        self.file.i64(name).unwrap_or_else(|| panic!("golden tensor {name} missing")).unwrap().into_iter().map(|v| v as u32).collect()
+        self.file
+            .i64(name)
+            .unwrap_or_else(|| panic!("golden tensor {name} missing"))
+            .unwrap()
+            .into_iter()
+            .map(|v| v as u32)
+            .collect()
     }
     pub fn usizes(&self, name: &str) -> Vec<usize> {
         self.ids(name).into_iter().map(|v| v as usize).collect()
@@ -46,6 +52,8 @@ pub fn assert_close(got: &[f32], want: &[f32], atol: f32, rtol: f32, what: &str)
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let d = (g - w).abs();
         max_diff = max_diff.max(d);
+        // Negated on purpose: NaN must count as a mismatch.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(d <= atol + rtol * w.abs()) {
             bad.push((i, g, w));
         }

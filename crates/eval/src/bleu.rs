@@ -80,11 +80,7 @@ pub fn segment_stats(hyp: &str, refs: &[&str]) -> BleuStats {
     let words = py_split(hyp);
     let testlen = words.len();
     // min((abs(l - testlen), l) for l in reflen)[1]
-    let reflen = reflens
-        .iter()
-        .copied()
-        .min_by_key(|&l| (l.abs_diff(testlen), l))
-        .expect("non-empty");
+    let reflen = reflens.iter().copied().min_by_key(|&l| (l.abs_diff(testlen), l)).expect("non-empty");
     let mut guess = [0; N];
     for (k, g) in guess.iter_mut().enumerate() {
         *g = (testlen + 1).saturating_sub(k + 1);
@@ -93,12 +89,7 @@ pub fn segment_stats(hyp: &str, refs: &[&str]) -> BleuStats {
     for (g, c) in ngram_counts(&words) {
         correct[g.len() - 1] += c.min(maxcounts.get(&g).copied().unwrap_or(0));
     }
-    BleuStats {
-        testlen,
-        reflen,
-        guess,
-        correct,
-    }
+    BleuStats { testlen, reflen, guess, correct }
 }
 
 fn bleu_from(correct: &[usize; N], guess: &[usize; N], testlen: usize, reflen: usize) -> [f64; N] {
@@ -132,17 +123,8 @@ pub fn bleu<S: AsRef<str>, R: AsRef<str>>(pairs: &[(S, Vec<R>)]) -> BleuResult {
         }
         segments.push(bleu_from(&st.correct, &st.guess, st.testlen, st.reflen));
     }
-    let corpus = bleu_from(
-        &totals.correct,
-        &totals.guess,
-        totals.testlen,
-        totals.reflen,
-    );
-    BleuResult {
-        corpus,
-        segments,
-        totals,
-    }
+    let corpus = bleu_from(&totals.correct, &totals.guess, totals.testlen, totals.reflen);
+    BleuResult { corpus, segments, totals }
 }
 
 #[cfg(test)]

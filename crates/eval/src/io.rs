@@ -93,10 +93,7 @@ pub fn parse_hyps(text: &str) -> Result<Vec<(String, String)>, String> {
         .map(|(k, c)| match c {
             Captions::One(s) => Ok((k, s)),
             Captions::List(mut l) if l.len() == 1 => Ok((k, l.remove(0))),
-            Captions::List(l) => Err(format!(
-                "id {k:?}: expected one hypothesis string, got {} strings",
-                l.len()
-            )),
+            Captions::List(l) => Err(format!("id {k:?}: expected one hypothesis string, got {} strings", l.len())),
         })
         .collect()
 }
@@ -108,13 +105,7 @@ mod tests {
     #[test]
     fn keeps_key_order() {
         let r = parse_refs(r#"{"b": ["x", "y"], "a": "z"}"#).unwrap();
-        assert_eq!(
-            r,
-            vec![
-                ("b".into(), vec!["x".into(), "y".into()]),
-                ("a".into(), vec!["z".into()])
-            ]
-        );
+        assert_eq!(r, vec![("b".into(), vec!["x".into(), "y".into()]), ("a".into(), vec!["z".into()])]);
         let h = parse_hyps(r#"{"2": "q", "1": ["p"]}"#).unwrap();
         assert_eq!(h, vec![("2".into(), "q".into()), ("1".into(), "p".into())]);
         assert!(parse_hyps(r#"{"1": 5}"#).is_err());

@@ -96,40 +96,23 @@ pub fn score_corpus(
 ) -> Result<Report, EvalError> {
     let rmap: BTreeMap<&str, &Vec<String>> = refs.iter().map(|(k, v)| (k.as_str(), v)).collect();
     let hmap: BTreeMap<&str, &String> = hyps.iter().map(|(k, v)| (k.as_str(), v)).collect();
-    let missing_hyps: Vec<String> = rmap
-        .keys()
-        .filter(|k| !hmap.contains_key(*k))
-        .map(|k| k.to_string())
-        .collect();
-    let missing_refs: Vec<String> = hmap
-        .keys()
-        .filter(|k| !rmap.contains_key(*k))
-        .map(|k| k.to_string())
-        .collect();
+    let missing_hyps: Vec<String> = rmap.keys().filter(|k| !hmap.contains_key(*k)).map(|k| k.to_string()).collect();
+    let missing_refs: Vec<String> = hmap.keys().filter(|k| !rmap.contains_key(*k)).map(|k| k.to_string()).collect();
     if !missing_hyps.is_empty() || !missing_refs.is_empty() {
-        return Err(EvalError::MissingIds {
-            missing_hyps,
-            missing_refs,
-        });
+        return Err(EvalError::MissingIds { missing_hyps, missing_refs });
     }
     if let Some((k, _)) = refs.iter().find(|(_, v)| v.is_empty()) {
         return Err(EvalError::NoReference(k.clone()));
     }
-    let flat: Vec<&str> = refs
-        .iter()
-        .flat_map(|(_, v)| v.iter().map(String::as_str))
-        .collect();
+    let flat: Vec<&str> = refs.iter().flat_map(|(_, v)| v.iter().map(String::as_str)).collect();
     let mut toks = ptb::ptb_tokenize_batch(&flat).into_iter();
     let mut tokenized_refs = BTreeMap::new();
     for (k, v) in refs {
         tokenized_refs.insert(k.clone(), toks.by_ref().take(v.len()).collect::<Vec<_>>());
     }
     let hyp_texts: Vec<&str> = hyps.iter().map(|(_, h)| h.as_str()).collect();
-    let tokenized_hyps: BTreeMap<String, String> = hyps
-        .iter()
-        .map(|(k, _)| k.clone())
-        .zip(ptb::ptb_tokenize_batch(&hyp_texts))
-        .collect();
+    let tokenized_hyps: BTreeMap<String, String> =
+        hyps.iter().map(|(k, _)| k.clone()).zip(ptb::ptb_tokenize_batch(&hyp_texts)).collect();
     Ok(score_tokenized(tokenized_refs, tokenized_hyps, meteor))
 }
 
@@ -142,32 +125,16 @@ pub fn score_tokenized(
     tokenized_hyps: BTreeMap<String, String>,
     meteor: Option<&meteor::Meteor>,
 ) -> Report {
-    let pairs: Vec<(String, Vec<String>)> = tokenized_hyps
-        .iter()
-        .map(|(k, h)| (h.clone(), tokenized_refs[k].clone()))
-        .collect();
+    let pairs: Vec<(String, Vec<String>)> =
+        tokenized_hyps.iter().map(|(k, h)| (h.clone(), tokenized_refs[k].clone())).collect();
     let b = bleu::bleu(&pairs);
     let m = meteor.map(|m| m.score_corpus(&pairs));
     let segments = tokenized_hyps
         .keys()
         .enumerate()
-        .map(|(i, k)| {
-            (
-                k.clone(),
-                SegmentScores {
-                    bleu: b.segments[i],
-                    meteor: m.as_ref().map(|m| m.segments[i]),
-                },
-            )
-        })
+        .map(|(i, k)| (k.clone(), SegmentScores { bleu: b.segments[i], meteor: m.as_ref().map(|m| m.segments[i]) }))
         .collect();
-    Report {
-        bleu: b.corpus,
-        meteor: m.map(|m| m.score),
-        segments,
-        tokenized_refs,
-        tokenized_hyps,
-    }
+    Report { bleu: b.corpus, meteor: m.map(|m| m.score), segments, tokenized_refs, tokenized_hyps }
 }
 
 #[cfg(test)]
@@ -176,14 +143,8 @@ mod tests {
 
     #[test]
     fn missing_ids_are_listed() {
-        let refs = vec![
-            ("a".to_string(), vec!["x".to_string()]),
-            ("b".to_string(), vec!["y".to_string()]),
-        ];
-        let hyps = vec![
-            ("a".to_string(), "x".to_string()),
-            ("c".to_string(), "z".to_string()),
-        ];
+        let refs = vec![("a".to_string(), vec!["x".to_string()]), ("b".to_string(), vec!["y".to_string()])];
+        let hyps = vec![("a".to_string(), "x".to_string()), ("c".to_string(), "z".to_string())];
         let e = score_corpus(&refs, &hyps, None).unwrap_err().to_string();
         assert!(e.contains("[b]") && e.contains("[c]"), "{e}");
     }

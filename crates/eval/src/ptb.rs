@@ -45,31 +45,29 @@
 //! 2000 random space-separated lines (all equal) and 2000 adversarial glued lines (140 differ).
 
 /// Tokens coco removes after PTB tokenization (`PUNCTUATIONS` in ptbtokenizer.py).
-pub const PUNCTUATIONS: [&str; 17] = [
-    "''", "'", "``", "`", "-LRB-", "-RRB-", "-LCB-", "-RCB-", ".", "?", "!", ",", ":", "-", "--",
-    "...", ";",
-];
+pub const PUNCTUATIONS: [&str; 17] =
+    ["''", "'", "``", "`", "-LRB-", "-RRB-", "-LCB-", "-RCB-", ".", "?", "!", ",", ":", "-", "--", "...", ";"];
 
 /// Abbreviations that keep their final period and are followed by an extra `.` token at a
 /// sentence end (space, then space or upper case) — the lexer's ABBREV1 (checked against the jar).
 const ABBREV1: &[&str] = &[
-    "jan", "feb", "mar", "apr", "jun", "jul", "aug", "sep", "sept", "oct", "nov", "dec", "mon",
-    "tue", "tues", "wed", "thu", "thurs", "fri", "calif", "ind", "inc", "co", "cos", "corp", "ltd",
-    "plc", "jr", "sr", "bros", "blvd", "rd", "esq", "etc", "al", "seq", "ext", "est", "tel", "sq",
+    "jan", "feb", "mar", "apr", "jun", "jul", "aug", "sep", "sept", "oct", "nov", "dec", "mon", "tue", "tues", "wed",
+    "thu", "thurs", "fri", "calif", "ind", "inc", "co", "cos", "corp", "ltd", "plc", "jr", "sr", "bros", "blvd", "rd",
+    "esq", "etc", "al", "seq", "ext", "est", "tel", "sq",
 ];
 
 /// Abbreviations that always keep their final period and never add a `.` (titles; ABBREV2).
 const ABBREV2: &[&str] = &[
-    "mr", "mrs", "ms", "dr", "drs", "prof", "profs", "sen", "sens", "rep", "reps", "atty", "attys",
-    "lt", "col", "gen", "messrs", "gov", "govs", "adm", "rev", "maj", "sgt", "cpl", "pvt", "capt",
-    "st", "ste", "ave", "pres", "lieut", "hon", "brig", "cmdr", "comdr", "pfc", "spc", "supt",
-    "supts", "det", "mm", "mme", "mmes", "mlle", "mlles", "vs", "dept",
+    "mr", "mrs", "ms", "dr", "drs", "prof", "profs", "sen", "sens", "rep", "reps", "atty", "attys", "lt", "col", "gen",
+    "messrs", "gov", "govs", "adm", "rev", "maj", "sgt", "cpl", "pvt", "capt", "st", "ste", "ave", "pres", "lieut",
+    "hon", "brig", "cmdr", "comdr", "pfc", "spc", "supt", "supts", "det", "mm", "mme", "mmes", "mlle", "mlles", "vs",
+    "dept",
 ];
 
 /// Abbreviations that keep their period only before a number (`no. 5`, `fig. 3`).
 const ABBREV_NUM: &[&str] = &[
-    "ca", "fig", "figs", "prop", "no", "nos", "sec", "secs", "sect", "sects", "art", "arts",
-    "para", "paras", "bldg", "pp", "op", "approx", "rs",
+    "ca", "fig", "figs", "prop", "no", "nos", "sec", "secs", "sect", "sects", "art", "arts", "para", "paras", "bldg",
+    "pp", "op", "approx", "rs",
 ];
 
 /// Words after which an acronym (`U.S.`, `x.`) is taken as sentence-final: the lexer's
@@ -139,27 +137,18 @@ fn sentence_start_follows(chars: &[char], i: usize) -> bool {
         return false;
     }
     let rest = &chars[j..];
-    let ends_ok = |k: usize| {
-        rest.get(k)
-            .is_none_or(|&c| is_space(c) || c == '?' || c == '!')
-    };
-    if rest[0] == '<' {
-        if let Some(k) = rest.iter().position(|&c| c == '>') {
-            return rest
-                .get(1)
-                .is_some_and(|c| c.is_ascii_alphabetic() || *c == '/')
-                && ends_ok(k + 1);
-        }
+    let ends_ok = |k: usize| rest.get(k).is_none_or(|&c| is_space(c) || c == '?' || c == '!');
+    if rest[0] == '<'
+        && let Some(k) = rest.iter().position(|&c| c == '>')
+    {
+        return rest.get(1).is_some_and(|c| c.is_ascii_alphabetic() || *c == '/') && ends_ok(k + 1);
     }
     SENTENCE_STARTS.iter().any(|w| {
         let wc: Vec<char> = w.chars().collect();
         // JFlex %caseless: the first letter is a case-sensitive class ([T]hen), the rest is caseless
         rest.len() >= wc.len()
             && rest[0] == wc[0]
-            && rest[1..wc.len()]
-                .iter()
-                .zip(&wc[1..])
-                .all(|(a, b)| a.to_lowercase().eq(b.to_lowercase()))
+            && rest[1..wc.len()].iter().zip(&wc[1..]).all(|(a, b)| a.to_lowercase().eq(b.to_lowercase()))
             && ends_ok(wc.len())
     })
 }
@@ -168,15 +157,7 @@ fn is_space(c: char) -> bool {
     matches!(
         c,
         ' ' | '\t' | '\u{a0}' | '\u{2000}'
-            ..='\u{200a}'
-                | '\u{3000}'
-                | '\n'
-                | '\r'
-                | '\u{b}'
-                | '\u{c}'
-                | '\u{85}'
-                | '\u{2028}'
-                | '\u{2029}'
+            ..='\u{200a}' | '\u{3000}' | '\n' | '\r' | '\u{b}' | '\u{c}' | '\u{85}' | '\u{2028}' | '\u{2029}'
     )
 }
 
@@ -193,11 +174,7 @@ pub fn ptb_line(line: &str) -> Vec<String> {
 /// file, so its look-ahead crosses line ends (a caption ending in `U.S.` or `x.` is tokenized
 /// differently when the next caption starts with `The`). Returns the tokens of each line.
 pub fn ptb_lines<S: AsRef<str>>(lines: &[S]) -> Vec<Vec<String>> {
-    let text = lines
-        .iter()
-        .map(|l| l.as_ref())
-        .collect::<Vec<_>>()
-        .join("\n");
+    let text = lines.iter().map(|l| l.as_ref()).collect::<Vec<_>>().join("\n");
     let mut out = vec![Vec::new(); lines.len()];
     for (l, t) in ptb_text(&text) {
         if let Some(v) = out.get_mut(l) {
@@ -238,12 +215,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
             while j < n && !is_space(chars[j]) {
                 j += 1;
             }
-            while j > i + 1
-                && matches!(
-                    chars[j - 1],
-                    '.' | ',' | ';' | ':' | '!' | '?' | ')' | '"' | '\''
-                )
-            {
+            while j > i + 1 && matches!(chars[j - 1], '.' | ',' | ';' | ':' | '!' | '?' | ')' | '"' | '\'') {
                 j -= 1;
             }
             out.push(chars[i..j].iter().collect());
@@ -256,21 +228,18 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
             continue;
         }
         // SGML-like tag
-        if c == '<' && i + 1 < n && chars[i + 1].is_ascii_alphabetic() {
-            if let Some(k) = chars[i..]
-                .iter()
-                .take_while(|&&x| x != '\n')
-                .position(|&x| x == '>')
-            {
-                let inner = &chars[i + 1..i + k];
-                if inner.iter().all(|&x| {
-                    x.is_ascii_alphanumeric()
-                        || matches!(x, '_' | ':' | '.' | '-' | ' ' | '=' | '"' | '\'' | '/')
-                }) {
-                    out.push(chars[i..=i + k].iter().collect());
-                    i += k + 1;
-                    continue;
-                }
+        if c == '<'
+            && i + 1 < n
+            && chars[i + 1].is_ascii_alphabetic()
+            && let Some(k) = chars[i..].iter().take_while(|&&x| x != '\n').position(|&x| x == '>')
+        {
+            let inner = &chars[i + 1..i + k];
+            if inner.iter().all(|&x| {
+                x.is_ascii_alphanumeric() || matches!(x, '_' | ':' | '.' | '-' | ' ' | '=' | '"' | '\'' | '/')
+            }) {
+                out.push(chars[i..=i + k].iter().collect());
+                i += k + 1;
+                continue;
             }
         }
         if c == '&' && lower.starts_with("&amp;") {
@@ -348,10 +317,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
                     continue;
                 }
                 // '90s: two digits and an optional s
-                let d = chars[i + 1..]
-                    .iter()
-                    .take_while(|x| x.is_ascii_digit())
-                    .count();
+                let d = chars[i + 1..].iter().take_while(|x| x.is_ascii_digit()).count();
                 if d == 2 {
                     let mut j = i + 3;
                     if chars.get(j).is_some_and(|&x| x == 's' || x == 'S') {
@@ -363,8 +329,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
                 }
             }
             // a lone quote: opening if a letter follows, else closing
-            let left = c == '\u{2018}'
-                || (c == '\'' && chars.get(i + 1).is_some_and(|x| x.is_alphabetic()));
+            let left = c == '\u{2018}' || (c == '\'' && chars.get(i + 1).is_some_and(|x| x.is_alphabetic()));
             out.push(if left { "`" } else { "'" }.into());
             i += 1;
             continue;
@@ -406,11 +371,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
                 while j < n && chars[j] == '-' {
                     j += 1;
                 }
-                out.push(if j - i >= 2 {
-                    "--".to_string()
-                } else {
-                    "-".to_string()
-                });
+                out.push(if j - i >= 2 { "--".to_string() } else { "-".to_string() });
                 i = j;
                 continue;
             }
@@ -427,11 +388,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
             while j < n && chars[j] == '.' {
                 j += 1;
             }
-            out.push(if j - i >= 3 {
-                "...".to_string()
-            } else {
-                ".".to_string()
-            });
+            out.push(if j - i >= 3 { "...".to_string() } else { ".".to_string() });
             i = if j - i >= 3 { j } else { i + 1 };
             continue;
         }
@@ -475,16 +432,13 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
             }
         }
         // 5 7/8: whole number, space, fraction -> one token with U+00A0
-        if c.is_ascii_digit() {
-            if let Some(len) = mixed_fraction_len(&chars[i..]) {
-                let tok: String = chars[i..i + len]
-                    .iter()
-                    .map(|&c| if c == ' ' { '\u{a0}' } else { c })
-                    .collect();
-                out.push(tok);
-                i += len;
-                continue;
-            }
+        if c.is_ascii_digit()
+            && let Some(len) = mixed_fraction_len(&chars[i..])
+        {
+            let tok: String = chars[i..i + len].iter().map(|&c| if c == ' ' { '\u{a0}' } else { c }).collect();
+            out.push(tok);
+            i += len;
+            continue;
         }
         if is_alnum(c) {
             let j = scan_word(&chars, i);
@@ -496,15 +450,12 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
             if i < n && chars[i] == '.' && !(i + 1 < n && chars[i + 1] == '.') {
                 let wl = word.to_lowercase();
                 let after = |k: usize| chars.get(i + k).copied();
-                let space_then = |pred: &dyn Fn(char) -> bool| {
-                    after(1).is_some_and(is_space) && after(2).is_some_and(pred)
-                };
+                let space_then =
+                    |pred: &dyn Fn(char) -> bool| after(1).is_some_and(is_space) && after(2).is_some_and(pred);
                 let upper_next = sentence_start_follows(&chars, i + 1);
                 let sent_end = space_then(&|c: char| c.is_uppercase() || is_space(c) || c == '<');
                 let acronym = wl.contains('.')
-                    && wl
-                        .split('.')
-                        .all(|p| p.chars().count() == 1 && p.chars().all(char::is_alphabetic));
+                    && wl.split('.').all(|p| p.chars().count() == 1 && p.chars().all(char::is_alphabetic));
                 let single = wl.chars().count() == 1 && wl.chars().all(|c| c.is_ascii_alphabetic());
                 if acronym {
                     word.push('.');
@@ -521,8 +472,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
                     extra_dot = sent_end;
                 } else if ABBREV2.contains(&wl.as_str())
                     || (ABBREV_NUM.contains(&wl.as_str())
-                        && (space_then(&|c: char| c.is_ascii_digit())
-                            || after(1).is_some_and(|c| c.is_ascii_digit())))
+                        && (space_then(&|c: char| c.is_ascii_digit()) || after(1).is_some_and(|c| c.is_ascii_digit())))
                 {
                     word.push('.');
                     i += 1;
@@ -548,12 +498,7 @@ fn ptb_text(text: &str) -> Vec<(usize, String)> {
 
 /// `{DIGIT}{1,4} {DIGIT}{1,4}/{DIGIT}{1,4}` (FRAC with a space) at the start of `chars`.
 fn mixed_fraction_len(chars: &[char]) -> Option<usize> {
-    let digits = |from: usize| {
-        chars[from..]
-            .iter()
-            .take_while(|c| c.is_ascii_digit())
-            .count()
-    };
+    let digits = |from: usize| chars[from..].iter().take_while(|c| c.is_ascii_digit()).count();
     let a = digits(0);
     if !(1..=4).contains(&a) || chars.get(a) != Some(&' ') {
         return None;
@@ -564,11 +509,7 @@ fn mixed_fraction_len(chars: &[char]) -> Option<usize> {
     }
     let c = digits(a + 2 + b);
     let end = a + 2 + b + c;
-    if !(1..=4).contains(&c)
-        || chars
-            .get(end)
-            .is_some_and(|&x| x.is_ascii_digit() || x == '/')
-    {
+    if !(1..=4).contains(&c) || chars.get(end).is_some_and(|&x| x.is_ascii_digit() || x == '/') {
         return None;
     }
     Some(end)
@@ -580,9 +521,7 @@ fn is_symbol(c: char) -> bool {
 
 fn email_len(chars: &[char]) -> Option<usize> {
     let mut j = 0;
-    while j < chars.len()
-        && (chars[j].is_ascii_alphanumeric() || matches!(chars[j], '.' | '_' | '-' | '+'))
-    {
+    while j < chars.len() && (chars[j].is_ascii_alphanumeric() || matches!(chars[j], '.' | '_' | '-' | '+')) {
         j += 1;
     }
     if j == 0 || j >= chars.len() || chars[j] != '@' {
@@ -596,11 +535,7 @@ fn email_len(chars: &[char]) -> Option<usize> {
         k -= 1;
     }
     let domain: String = chars[j + 1..k].iter().collect();
-    if domain.contains('.') && domain.split('.').all(|p| !p.is_empty()) {
-        Some(k)
-    } else {
-        None
-    }
+    if domain.contains('.') && domain.split('.').all(|p| !p.is_empty()) { Some(k) } else { None }
 }
 
 /// Length of a clitic (`s`, `re`, `ve`, `ll`, `d`, `m`, `t` of n't handled elsewhere) at the start of
@@ -665,9 +600,7 @@ fn scan_word(chars: &[char], start: usize) -> usize {
         let next_alnum = next.is_some_and(is_alnum);
         let prev = if i > start { chars[i - 1] } else { ' ' };
         let so_far = &chars[start..i];
-        let all_numeric = so_far
-            .iter()
-            .all(|c| c.is_ascii_digit() || matches!(c, '.' | ',' | ':'));
+        let all_numeric = so_far.iter().all(|c| c.is_ascii_digit() || matches!(c, '.' | ',' | ':'));
         let ok = match c {
             '-' => {
                 let j = next_alnum && is_alnum(prev);
@@ -691,15 +624,10 @@ fn scan_word(chars: &[char], start: usize) -> usize {
                 } else {
                     // a clitic followed by a non-letter: 's 're 've 'll 'd 'm; the token ends
                     // right after it (I'm3.5 -> I 'm 3.5)
-                    let rest: String = chars[i + 1..]
-                        .iter()
-                        .take_while(|c| c.is_alphabetic())
-                        .collect();
+                    let rest: String = chars[i + 1..].iter().take_while(|c| c.is_alphabetic()).collect();
                     let len = rest.chars().count();
                     let after = chars.get(i + 1 + len).copied();
-                    if clitic(&rest.to_lowercase()).is_some()
-                        && !after.is_some_and(char::is_alphabetic)
-                    {
+                    if clitic(&rest.to_lowercase()).is_some() && !after.is_some_and(char::is_alphabetic) {
                         return i + 1 + len;
                     }
                     false
@@ -717,23 +645,15 @@ fn scan_word(chars: &[char], start: usize) -> usize {
             }
             '/' => next_alnum && is_alnum(prev),
             // WORD: letters may be joined by [.!?] before a letter (fish?robots, as the jar)
-            '?' | '!' => {
-                !all_numeric
-                    && !hyphenated
-                    && next.is_some_and(char::is_alphabetic)
-                    && is_alnum(prev)
-            }
+            '?' | '!' => !all_numeric && !hyphenated && next.is_some_and(char::is_alphabetic) && is_alnum(prev),
             // AT&T, Q&A (upper-case letters only: THINGA)
             '&' => {
-                let j = next.is_some_and(|x| x.is_ascii_uppercase())
-                    && so_far.iter().all(|x| x.is_ascii_uppercase());
+                let j = next.is_some_and(|x| x.is_ascii_uppercase()) && so_far.iter().all(|x| x.is_ascii_uppercase());
                 thinga |= j;
                 j
             }
             ',' | ':' => {
-                let j = prev.is_ascii_digit()
-                    && next.is_some_and(|x| x.is_ascii_digit())
-                    && all_numeric;
+                let j = prev.is_ascii_digit() && next.is_some_and(|x| x.is_ascii_digit()) && all_numeric;
                 numeric |= j;
                 j
             }
@@ -752,14 +672,7 @@ fn scan_word(chars: &[char], start: usize) -> usize {
 fn split_word(word: &str, out: &mut Vec<String>) {
     let lw = word.to_lowercase();
     // Words the lexer splits in two
-    for (w, k) in [
-        ("cannot", 3),
-        ("gonna", 3),
-        ("gotta", 3),
-        ("wanna", 3),
-        ("lemme", 3),
-        ("gimme", 3),
-    ] {
+    for (w, k) in [("cannot", 3), ("gonna", 3), ("gotta", 3), ("wanna", 3), ("lemme", 3), ("gimme", 3)] {
         if lw == w {
             out.push(word[..k].to_string());
             out.push(word[k..].to_string());
@@ -769,22 +682,25 @@ fn split_word(word: &str, out: &mut Vec<String>) {
     let norm: String = word.replace('\u{2019}', "'");
     let ln = norm.to_lowercase();
     // no.5 -> no. 5 (numeric-only abbreviation glued to its number)
-    if let Some((a, b)) = ln.split_once('.') {
-        if ABBREV_NUM.contains(&a) && !b.is_empty() && b.chars().all(|c| c.is_ascii_digit()) {
-            let k = a.len() + 1;
-            out.push(norm[..k].to_string());
-            out.push(norm[k..].to_string());
-            return;
-        }
+    if let Some((a, b)) = ln.split_once('.')
+        && ABBREV_NUM.contains(&a)
+        && !b.is_empty()
+        && b.chars().all(|c| c.is_ascii_digit())
+    {
+        let k = a.len() + 1;
+        out.push(norm[..k].to_string());
+        out.push(norm[k..].to_string());
+        return;
     }
     // rock'n'roll -> rock 'n' roll
-    if let Some(pos) = ln.find("'n'") {
-        if pos > 0 && pos + 3 < ln.len() {
-            split_word(&norm[..pos], out);
-            out.push(norm[pos..pos + 3].to_string());
-            split_word(&norm[pos + 3..], out);
-            return;
-        }
+    if let Some(pos) = ln.find("'n'")
+        && pos > 0
+        && pos + 3 < ln.len()
+    {
+        split_word(&norm[..pos], out);
+        out.push(norm[pos..pos + 3].to_string());
+        split_word(&norm[pos + 3..], out);
+        return;
     }
     // y'all, y'know -> y' all
     if ln.starts_with("y'") && ln.len() > 2 && ln[2..].chars().all(char::is_alphabetic) {
@@ -793,22 +709,21 @@ fn split_word(word: &str, out: &mut Vec<String>) {
         return;
     }
     // n't glued to a following word: don'tthe -> do n'tthe (as the jar)
-    if let Some(pos) = ln.find("n't") {
-        if pos > 0 && pos + 3 < ln.len() && ln[..pos].chars().all(char::is_alphabetic) {
-            out.push(norm[..pos].to_string());
-            out.push(norm[pos..].to_string());
-            return;
-        }
+    if let Some(pos) = ln.find("n't")
+        && pos > 0
+        && pos + 3 < ln.len()
+        && ln[..pos].chars().all(char::is_alphabetic)
+    {
+        out.push(norm[..pos].to_string());
+        out.push(norm[pos..].to_string());
+        return;
     }
     let mut tail: Vec<String> = Vec::new();
     let mut cur = norm.clone();
     loop {
         let lc = cur.to_lowercase();
         // n't
-        if lc.len() > 3
-            && lc.ends_with("n't")
-            && lc[..lc.len() - 3].chars().all(char::is_alphabetic)
-        {
+        if lc.len() > 3 && lc.ends_with("n't") && lc[..lc.len() - 3].chars().all(char::is_alphabetic) {
             let cut = cur.len() - 3;
             tail.push(cur[cut..].to_string());
             cur.truncate(cut);
@@ -818,10 +733,7 @@ fn split_word(word: &str, out: &mut Vec<String>) {
         if let Some(pos) = lc.rfind('\'') {
             let t = &lc[pos + 1..];
             let head = &lc[..pos];
-            if clitic(t).is_some()
-                && !head.is_empty()
-                && !(head.chars().count() == 1 && "dol".contains(head))
-            {
+            if clitic(t).is_some() && !head.is_empty() && !(head.chars().count() == 1 && "dol".contains(head)) {
                 tail.push(cur[pos..].to_string());
                 cur.truncate(pos);
                 continue;
@@ -846,11 +758,7 @@ fn word_prefix(word: &str, norm: &str, cut: usize) -> String {
 
 /// The jar's `-preserveLines -lowerCase` output for one line: tokens joined by single spaces.
 pub fn ptb_lower_line(line: &str) -> String {
-    ptb_line(line)
-        .iter()
-        .map(|t| t.to_lowercase())
-        .collect::<Vec<_>>()
-        .join(" ")
+    ptb_line(line).iter().map(|t| t.to_lowercase()).collect::<Vec<_>>().join(" ")
 }
 
 /// coco-caption's tokenization of a batch of captions, exactly as `PTBTokenizer.tokenize` runs
@@ -859,10 +767,7 @@ pub fn ptb_lower_line(line: &str) -> String {
 /// [`PUNCTUATIONS`] removed. Pass the captions in coco's order (dict order of ids, then each id's
 /// captions in order); hypotheses and references are separate batches.
 pub fn ptb_tokenize_batch<S: AsRef<str>>(captions: &[S]) -> Vec<String> {
-    let lines: Vec<String> = captions
-        .iter()
-        .map(|c| c.as_ref().replace('\n', " "))
-        .collect();
+    let lines: Vec<String> = captions.iter().map(|c| c.as_ref().replace('\n', " ")).collect();
     ptb_lines(&lines)
         .into_iter()
         .map(|toks| {
@@ -880,11 +785,7 @@ pub fn ptb_tokenize_batch<S: AsRef<str>>(captions: &[S]) -> Vec<String> {
 /// (as the Python wrapper replaces them).
 pub fn ptb_tokenize(caption: &str) -> String {
     let line = caption.replace('\n', " ");
-    ptb_lower_line(&line)
-        .split(' ')
-        .filter(|w| !PUNCTUATIONS.contains(w))
-        .collect::<Vec<_>>()
-        .join(" ")
+    ptb_lower_line(&line).split(' ').filter(|w| !PUNCTUATIONS.contains(w)).collect::<Vec<_>>().join(" ")
 }
 
 #[cfg(test)]
@@ -893,17 +794,8 @@ mod tests {
 
     #[test]
     fn spec_examples() {
-        assert_eq!(
-            ptb_tokenize("pick fish, place fish on the towel"),
-            "pick fish place fish on the towel"
-        );
-        assert_eq!(
-            ptb_tokenize("Pick the fish and place it on the towel."),
-            "pick the fish and place it on the towel"
-        );
-        assert_eq!(
-            ptb_lower_line("don't put the robot's cup"),
-            "do n't put the robot 's cup"
-        );
+        assert_eq!(ptb_tokenize("pick fish, place fish on the towel"), "pick fish place fish on the towel");
+        assert_eq!(ptb_tokenize("Pick the fish and place it on the towel."), "pick the fish and place it on the towel");
+        assert_eq!(ptb_lower_line("don't put the robot's cup"), "do n't put the robot 's cup");
     }
 }

@@ -20,10 +20,7 @@ fn fixtures() -> PathBuf {
 
 fn load(name: &str) -> Value {
     let p = fixtures().join(name);
-    serde_json::from_str(
-        &std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
-    )
-    .unwrap()
+    serde_json::from_str(&std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
 }
 
 type RefList = Vec<(String, Vec<String>)>;
@@ -38,38 +35,20 @@ struct Corpus {
 impl Corpus {
     /// `(id, refs)` and `(id, hyp)` in coco's (file) order.
     fn ordered(&self) -> (RefList, HypList) {
-        let r = self
-            .order
-            .iter()
-            .map(|k| (k.clone(), self.refs[k].clone()))
-            .collect();
-        let h = self
-            .order
-            .iter()
-            .map(|k| (k.clone(), self.hyps[k].clone()))
-            .collect();
+        let r = self.order.iter().map(|k| (k.clone(), self.refs[k].clone())).collect();
+        let h = self.order.iter().map(|k| (k.clone(), self.hyps[k].clone())).collect();
         (r, h)
     }
 }
 
 fn strs(v: &Value) -> Vec<String> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s.as_str().unwrap().to_string())
-        .collect()
+    v.as_array().unwrap().iter().map(|s| s.as_str().unwrap().to_string()).collect()
 }
 
 fn corpus_from(v: &Value) -> Corpus {
     let order = strs(&v["order"]);
-    let refs = order
-        .iter()
-        .map(|k| (k.clone(), strs(&v["refs"][k])))
-        .collect();
-    let hyps = order
-        .iter()
-        .map(|k| (k.clone(), v["hyps"][k].as_str().unwrap().to_string()))
-        .collect();
+    let refs = order.iter().map(|k| (k.clone(), strs(&v["refs"][k]))).collect();
+    let hyps = order.iter().map(|k| (k.clone(), v["hyps"][k].as_str().unwrap().to_string())).collect();
     Corpus { order, refs, hyps }
 }
 
@@ -78,34 +57,17 @@ fn cases() -> Vec<(&'static str, Corpus, Value)> {
     let main = load("corpus.json");
     let exp = load("expected.json");
     let spec = load("spec56.json");
-    vec![
-        ("corpus", corpus_from(&main), exp),
-        ("spec56", corpus_from(&spec), spec),
-    ]
+    vec![("corpus", corpus_from(&main), exp), ("spec56", corpus_from(&spec), spec)]
 }
 
 fn tokenized(exp: &Value, c: &Corpus) -> (BTreeMap<String, Vec<String>>, BTreeMap<String, String>) {
-    let r = c
-        .order
-        .iter()
-        .map(|k| (k.clone(), strs(&exp["ptb"]["refs"][k])))
-        .collect();
-    let h = c
-        .order
-        .iter()
-        .map(|k| {
-            (
-                k.clone(),
-                exp["ptb"]["hyps"][k].as_str().unwrap().to_string(),
-            )
-        })
-        .collect();
+    let r = c.order.iter().map(|k| (k.clone(), strs(&exp["ptb"]["refs"][k]))).collect();
+    let h = c.order.iter().map(|k| (k.clone(), exp["ptb"]["hyps"][k].as_str().unwrap().to_string())).collect();
     (r, h)
 }
 
 fn meteor() -> Meteor {
-    let res = MeteorResources::load(&fixtures().join("meteor-en.subset.v1.gz"))
-        .expect("subset resources");
+    let res = MeteorResources::load(&fixtures().join("meteor-en.subset.v1.gz")).expect("subset resources");
     Meteor::new(res)
 }
 
@@ -128,16 +90,8 @@ fn ptb_matches_jar_on_every_caption() {
     for (name, c, exp) in cases() {
         let (tr, th) = tokenized(&exp, &c);
         // coco tokenizes all references as one file and all hypotheses as another
-        let raw_refs: Vec<&str> = c
-            .order
-            .iter()
-            .flat_map(|k| c.refs[k].iter().map(String::as_str))
-            .collect();
-        let want_refs: Vec<&str> = c
-            .order
-            .iter()
-            .flat_map(|k| tr[k].iter().map(String::as_str))
-            .collect();
+        let raw_refs: Vec<&str> = c.order.iter().flat_map(|k| c.refs[k].iter().map(String::as_str)).collect();
+        let want_refs: Vec<&str> = c.order.iter().flat_map(|k| tr[k].iter().map(String::as_str)).collect();
         let raw_hyps: Vec<&str> = c.order.iter().map(|k| c.hyps[k].as_str()).collect();
         let want_hyps: Vec<&str> = c.order.iter().map(|k| th[k].as_str()).collect();
         for (raw, want) in [(raw_refs, want_refs), (raw_hyps, want_hyps)] {
@@ -150,36 +104,19 @@ fn ptb_matches_jar_on_every_caption() {
             }
         }
     }
-    assert!(
-        bad.is_empty(),
-        "{} of {n} captions differ:\n{}",
-        bad.len(),
-        bad.join("\n")
-    );
+    assert!(bad.is_empty(), "{} of {n} captions differ:\n{}", bad.len(), bad.join("\n"));
 }
 
 /// The jar's raw output (before coco's filter) on a batch of lines written as one file.
 fn check_raw_lines(cases: &Value) -> Vec<String> {
-    let inputs: Vec<&str> = cases
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| c["input"].as_str().unwrap())
-        .collect();
+    let inputs: Vec<&str> = cases.as_array().unwrap().iter().map(|c| c["input"].as_str().unwrap()).collect();
     let got = ptb::ptb_lines(&inputs);
     let mut bad = Vec::new();
     for (c, g) in cases.as_array().unwrap().iter().zip(got) {
         let want = c["jar"].as_str().unwrap();
-        let g = g
-            .iter()
-            .map(|t| t.to_lowercase())
-            .collect::<Vec<_>>()
-            .join(" ");
+        let g = g.iter().map(|t| t.to_lowercase()).collect::<Vec<_>>().join(" ");
         if g != want {
-            bad.push(format!(
-                "{:?}\n   jar  {want:?}\n   rust {g:?}",
-                c["input"].as_str().unwrap()
-            ));
+            bad.push(format!("{:?}\n   jar  {want:?}\n   rust {g:?}", c["input"].as_str().unwrap()));
         }
     }
     bad
@@ -188,12 +125,7 @@ fn check_raw_lines(cases: &Value) -> Vec<String> {
 #[test]
 fn ptb_tricky_cases() {
     let bad = check_raw_lines(&load("ptb_cases.json"));
-    assert!(
-        bad.is_empty(),
-        "{} tricky lines differ:\n{}",
-        bad.len(),
-        bad.join("\n")
-    );
+    assert!(bad.is_empty(), "{} tricky lines differ:\n{}", bad.len(), bad.join("\n"));
 }
 
 /// 2000 random lines of tricky tokens separated by spaces: all must match the jar. 2000 more with
@@ -203,17 +135,9 @@ fn ptb_tricky_cases() {
 fn ptb_fuzz() {
     let fuzz = load("ptb_fuzz.json");
     let bad = check_raw_lines(&fuzz["spaced"]);
-    assert!(
-        bad.is_empty(),
-        "{} spaced fuzz lines differ:\n{}",
-        bad.len(),
-        bad.join("\n")
-    );
+    assert!(bad.is_empty(), "{} spaced fuzz lines differ:\n{}", bad.len(), bad.join("\n"));
     let glued = check_raw_lines(&fuzz["glued"]);
-    eprintln!(
-        "glued fuzz: {} / 2000 lines differ from the jar",
-        glued.len()
-    );
+    eprintln!("glued fuzz: {} / 2000 lines differ from the jar", glued.len());
     assert!(
         glued.len() <= GLUED_FUZZ_KNOWN_DIFFS,
         "{} glued lines differ (was {GLUED_FUZZ_KNOWN_DIFFS}):\n{}",
@@ -229,11 +153,7 @@ const GLUED_FUZZ_KNOWN_DIFFS: usize = 140;
 fn bleu_matches_pycocoevalcap() {
     for (name, c, exp) in cases() {
         let (tr, th) = tokenized(&exp, &c);
-        let pairs: Vec<(String, Vec<String>)> = c
-            .order
-            .iter()
-            .map(|k| (th[k].clone(), tr[k].clone()))
-            .collect();
+        let pairs: Vec<(String, Vec<String>)> = c.order.iter().map(|k| (th[k].clone(), tr[k].clone())).collect();
         let b = bleu::bleu(&pairs);
         for k in 0..4 {
             let want = f(&exp["bleu"]["corpus"][k]);
@@ -268,11 +188,7 @@ fn meteor_matches_jar() {
     let mut worst: f64 = 0.0;
     for (name, c, exp) in cases() {
         let (tr, th) = tokenized(&exp, &c);
-        let pairs: Vec<(String, Vec<String>)> = c
-            .order
-            .iter()
-            .map(|k| (th[k].clone(), tr[k].clone()))
-            .collect();
+        let pairs: Vec<(String, Vec<String>)> = c.order.iter().map(|k| (th[k].clone(), tr[k].clone())).collect();
         let r = m.score_corpus(&pairs);
         let mut bad = Vec::new();
         for (i, id) in c.order.iter().enumerate() {
@@ -280,11 +196,7 @@ fn meteor_matches_jar() {
             let d = (r.segments[i] - want).abs();
             worst = worst.max(d);
             if d > 1e-12 {
-                let stats = exp["meteor"]
-                    .get("stats")
-                    .and_then(|s| s.get(id))
-                    .and_then(Value::as_str)
-                    .unwrap_or("?");
+                let stats = exp["meteor"].get("stats").and_then(|s| s.get(id)).and_then(Value::as_str).unwrap_or("?");
                 bad.push(format!(
                     "{name}/{id}: {} vs jar {want}\n   hyp {:?} refs {:?}\n   rust {}\n   jar  {stats}",
                     r.segments[i],
@@ -294,18 +206,9 @@ fn meteor_matches_jar() {
                 ));
             }
         }
-        assert!(
-            bad.is_empty(),
-            "{} segments differ:\n{}",
-            bad.len(),
-            bad.join("\n")
-        );
+        assert!(bad.is_empty(), "{} segments differ:\n{}", bad.len(), bad.join("\n"));
         let want = f(&exp["meteor"]["final"]);
-        assert!(
-            (r.score - want).abs() < 1e-12,
-            "{name} METEOR {} vs {want}",
-            r.score
-        );
+        assert!((r.score - want).abs() < 1e-12, "{name} METEOR {} vs {want}", r.score);
     }
     eprintln!("max |segment METEOR - jar| = {worst:e}");
     assert!(worst < 1e-12);
@@ -316,18 +219,10 @@ fn meteor_stats_lines_match_jar() {
     let m = meteor();
     let (_, c, exp) = cases().remove(0);
     let (tr, th) = tokenized(&exp, &c);
-    let pairs: Vec<(String, Vec<String>)> = c
-        .order
-        .iter()
-        .map(|k| (th[k].clone(), tr[k].clone()))
-        .collect();
+    let pairs: Vec<(String, Vec<String>)> = c.order.iter().map(|k| (th[k].clone(), tr[k].clone())).collect();
     let r = m.score_corpus(&pairs);
     for (i, id) in c.order.iter().enumerate() {
-        assert_eq!(
-            r.stats[i].to_jar_string(),
-            exp["meteor"]["stats"][id].as_str().unwrap(),
-            "{id}"
-        );
+        assert_eq!(r.stats[i].to_jar_string(), exp["meteor"]["stats"][id].as_str().unwrap(), "{id}");
     }
 }
 
@@ -339,29 +234,14 @@ fn end_to_end_from_raw_strings() {
         let rep = score_corpus(&r, &h, Some(&m)).unwrap();
         for k in 0..4 {
             let want = f(&exp["bleu"]["corpus"][k]);
-            assert!(
-                (rep.bleu[k] - want).abs() <= 1e-9,
-                "{name} BLEU-{} {} vs {want}",
-                k + 1,
-                rep.bleu[k]
-            );
+            assert!((rep.bleu[k] - want).abs() <= 1e-9, "{name} BLEU-{} {} vs {want}", k + 1, rep.bleu[k]);
         }
         let want = f(&exp["meteor"]["final"]);
-        assert!(
-            (rep.meteor.unwrap() - want).abs() <= 1e-4,
-            "{name} METEOR {:?} vs {want}",
-            rep.meteor
-        );
+        assert!((rep.meteor.unwrap() - want).abs() <= 1e-4, "{name} METEOR {:?} vs {want}", rep.meteor);
         for id in &c.order {
             let s = &rep.segments[id];
-            assert!(
-                (s.bleu[1] - f(&exp["bleu"]["segments"][id][1])).abs() <= 1e-9,
-                "{name}/{id} BLEU-2"
-            );
-            assert!(
-                (s.meteor.unwrap() - f(&exp["meteor"]["segments"][id])).abs() <= 1e-4,
-                "{name}/{id} METEOR"
-            );
+            assert!((s.bleu[1] - f(&exp["bleu"]["segments"][id][1])).abs() <= 1e-9, "{name}/{id} BLEU-2");
+            assert!((s.meteor.unwrap() - f(&exp["meteor"]["segments"][id])).abs() <= 1e-4, "{name}/{id} METEOR");
         }
     }
 }
@@ -372,21 +252,9 @@ fn spec56_values() {
     let c = corpus_from(&spec);
     let (tr, th) = tokenized(&spec, &c);
     let rep = score_tokenized(tr, th, Some(&meteor()));
-    assert_eq!(
-        rep.bleu,
-        [
-            0.6065306596115452,
-            0.5349097626152762,
-            0.5249011454180272,
-            0.5064500821621801
-        ]
-    );
+    assert_eq!(rep.bleu, [0.6065306596115452, 0.5349097626152762, 0.5249011454180272, 0.5064500821621801]);
     assert!((rep.meteor.unwrap() - 0.38182538731443644).abs() < 1e-15);
-    let seg: Vec<f64> = c
-        .order
-        .iter()
-        .map(|k| rep.segments[k].meteor.unwrap())
-        .collect();
+    let seg: Vec<f64> = c.order.iter().map(|k| rep.segments[k].meteor.unwrap()).collect();
     let want = [0.49220658795856287, 0.35036496350364965, 0.319191237100613];
     for (g, w) in seg.iter().zip(want) {
         assert!((g - w).abs() < 1e-15, "{g} vs {w}");
@@ -421,15 +289,9 @@ fn meteor_lines(m: &Meteor) -> Vec<Vec<String>> {
             }
         }
         let (r, h) = c.ordered();
-        let flat: Vec<&str> = r
-            .iter()
-            .flat_map(|(_, v)| v.iter().map(String::as_str))
-            .collect();
+        let flat: Vec<&str> = r.iter().flat_map(|(_, v)| v.iter().map(String::as_str)).collect();
         let hy: Vec<&str> = h.iter().map(|(_, v)| v.as_str()).collect();
-        for s in ptb::ptb_tokenize_batch(&flat)
-            .iter()
-            .chain(&ptb::ptb_tokenize_batch(&hy))
-        {
+        for s in ptb::ptb_tokenize_batch(&flat).iter().chain(&ptb::ptb_tokenize_batch(&hy)) {
             lines.push(m.normalize(s));
         }
     }
@@ -445,11 +307,8 @@ fn make_meteor_subset() {
     let raw = RawSections::parse(&read_maybe_gz(&full).unwrap()).unwrap();
     // Normalization only needs the non-breaking prefixes.
     let m = Meteor::new(
-        MeteorResources::from_sections(&RawSections {
-            nonbreaking: raw.nonbreaking.clone(),
-            ..Default::default()
-        })
-        .unwrap(),
+        MeteorResources::from_sections(&RawSections { nonbreaking: raw.nonbreaking.clone(), ..Default::default() })
+            .unwrap(),
     );
     let sub = restrict(&raw, &meteor_lines(&m)).unwrap();
     let text = sub.to_text();
@@ -474,23 +333,12 @@ fn full_resources_match_jar() {
     let m = Meteor::new(res);
     for (name, c, exp) in cases() {
         let (tr, th) = tokenized(&exp, &c);
-        let pairs: Vec<(String, Vec<String>)> = c
-            .order
-            .iter()
-            .map(|k| (th[k].clone(), tr[k].clone()))
-            .collect();
+        let pairs: Vec<(String, Vec<String>)> = c.order.iter().map(|k| (th[k].clone(), tr[k].clone())).collect();
         let r = m.score_corpus(&pairs);
         let want = f(&exp["meteor"]["final"]);
-        assert!(
-            (r.score - want).abs() < 1e-12,
-            "{name} METEOR {} vs {want}",
-            r.score
-        );
+        assert!((r.score - want).abs() < 1e-12, "{name} METEOR {} vs {want}", r.score);
         for (i, id) in c.order.iter().enumerate() {
-            assert!(
-                (r.segments[i] - f(&exp["meteor"]["segments"][id])).abs() < 1e-12,
-                "{name}/{id}"
-            );
+            assert!((r.segments[i] - f(&exp["meteor"]["segments"][id])).abs() < 1e-12, "{name}/{id}");
         }
     }
 }
@@ -507,10 +355,7 @@ fn jar_raw_strings_match() {
     use std::process::{Command, Stdio};
     let jar = PathBuf::from(std::env::var("AVBLIP_METEOR_JAR").expect("set AVBLIP_METEOR_JAR"));
     let m = Meteor::new(MeteorResources::load(&MeteorResources::locate(None)).unwrap());
-    let mut corpora: Vec<(String, Corpus)> = cases()
-        .into_iter()
-        .map(|(n, c, _)| (n.to_string(), c))
-        .collect();
+    let mut corpora: Vec<(String, Corpus)> = cases().into_iter().map(|(n, c, _)| (n.to_string(), c)).collect();
     // Optional extra corpus (same format as corpus.json), e.g. built from ptb_fuzz.json lines.
     if let Ok(p) = std::env::var("AVBLIP_JAR_CORPUS") {
         let v: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
@@ -574,12 +419,7 @@ fn jar_raw_strings_match() {
                 ));
             }
         }
-        assert!(
-            bad.is_empty(),
-            "{} segments differ:\n{}",
-            bad.len(),
-            bad.join("\n")
-        );
+        assert!(bad.is_empty(), "{} segments differ:\n{}", bad.len(), bad.join("\n"));
         assert!(
             (r.score - jar_scores[c.order.len()]).abs() < 1e-12,
             "{name} final {} vs {}",

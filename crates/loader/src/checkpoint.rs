@@ -46,14 +46,21 @@ impl SafetensorsFile {
         let corrupt = |msg: String| LoadError::Corrupt { path: path.to_path_buf(), msg };
         let len = map.len() as u64;
         if len < 8 {
-            return Err(corrupt(format!("truncated: {len} bytes, a safetensors file starts with an 8-byte header length")));
+            return Err(corrupt(format!(
+                "truncated: {len} bytes, a safetensors file starts with an 8-byte header length"
+            )));
         }
         let n = u64::from_le_bytes(map[..8].try_into().expect("8 bytes"));
         if n > MAX_HEADER {
-            return Err(corrupt(format!("header length {n} bytes is over the {MAX_HEADER}-byte limit (not a safetensors file, or corrupt)")));
+            return Err(corrupt(format!(
+                "header length {n} bytes is over the {MAX_HEADER}-byte limit (not a safetensors file, or corrupt)"
+            )));
         }
         if 8 + n > len {
-            return Err(corrupt(format!("truncated: header says {n} bytes of JSON but the file has only {} after the length", len - 8)));
+            return Err(corrupt(format!(
+                "truncated: header says {n} bytes of JSON but the file has only {} after the length",
+                len - 8
+            )));
         }
         let (_, meta) = safetensors::SafeTensors::read_metadata(&map).map_err(|e| {
             use safetensors::SafeTensorError as E;
@@ -73,7 +80,10 @@ impl SafetensorsFile {
         let mut tensors = HashMap::new();
         for (name, info) in meta.tensors() {
             let (s, e) = info.data_offsets;
-            tensors.insert(name, TensorInfo { dtype: info.dtype, shape: info.shape.clone(), start: base + s, end: base + e });
+            tensors.insert(
+                name,
+                TensorInfo { dtype: info.dtype, shape: info.shape.clone(), start: base + s, end: base + e },
+            );
         }
         let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
         Ok(SafetensorsFile { path: path.to_path_buf(), map: Arc::new(map), tensors, metadata })
@@ -113,15 +123,17 @@ impl SafetensorsFile {
                 let n = bytes.len() / 4;
                 let src: Arc<dyn ByteSource> = self.map.clone();
                 Ok(Buffer::shared(src, info.start, n).unwrap_or_else(|| {
-                    Buffer::owned(bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect())
+                    Buffer::owned(
+                        bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect(),
+                    )
                 }))
             }
-            Dtype::F16 => Ok(Buffer::owned(
-                bytes.chunks_exact(2).map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-            )),
-            Dtype::BF16 => Ok(Buffer::owned(
-                bytes.chunks_exact(2).map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-            )),
+            Dtype::F16 => {
+                Ok(Buffer::owned(bytes.chunks_exact(2).map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()))
+            }
+            Dtype::BF16 => {
+                Ok(Buffer::owned(bytes.chunks_exact(2).map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()))
+            }
             other => Err(LoadError::Dtype {
                 name: name.to_string(),
                 path: self.path.clone(),
@@ -137,7 +149,9 @@ impl SafetensorsFile {
         let bytes = &self.map[info.start..info.end];
         Some(match info.dtype {
             Dtype::I64 => Ok(bytes.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8"))).collect()),
-            Dtype::I32 => Ok(bytes.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().expect("4")) as i64).collect()),
+            Dtype::I32 => {
+                Ok(bytes.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().expect("4")) as i64).collect())
+            }
             other => Err(LoadError::Dtype {
                 name: name.to_string(),
                 path: self.path.clone(),
@@ -201,7 +215,10 @@ impl Checkpoint {
             }
             let ck = Self::from_files(path, files)?;
             for (name, shard) in &idx.weight_map {
-                let holder = ck.owner.get(name).map(|&i| ck.files[i].path.file_name().unwrap_or_default().to_string_lossy().to_string());
+                let holder = ck
+                    .owner
+                    .get(name)
+                    .map(|&i| ck.files[i].path.file_name().unwrap_or_default().to_string_lossy().to_string());
                 if holder.as_deref() != Some(shard.as_str()) {
                     return Err(LoadError::Corrupt {
                         path: index.clone(),

@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use avblip_loader::{read_json, Checkpoint, LoadError};
+use avblip_loader::{Checkpoint, LoadError, read_json};
 use safetensors::tensor::{Dtype, TensorView};
 
 /// A fresh empty directory under the system temp dir.
@@ -107,7 +107,10 @@ fn wrong_shape_gives_expected_and_found() {
     write(&d.join("model.safetensors"), &[("w", Dtype::F32, vec![2, 3], f32_bytes(&[0.0; 6]))]);
     let ck = Checkpoint::open(&d).unwrap();
     let m = ck.f32("w", &[3, 2]).unwrap_err().to_string();
-    assert!(m.contains("`w`") && m.contains("[2, 3]") && m.contains("expected [3, 2]") && m.contains("model.safetensors"), "{m}");
+    assert!(
+        m.contains("`w`") && m.contains("[2, 3]") && m.contains("expected [3, 2]") && m.contains("model.safetensors"),
+        "{m}"
+    );
 }
 
 #[test]
@@ -126,7 +129,11 @@ fn f16_and_bf16_convert_and_aligned_f32_is_zero_copy() {
     let b: Vec<u8> = [0.25f32, 3.0].iter().flat_map(|v| half::bf16::from_f32(*v).to_le_bytes()).collect();
     write(
         &d.join("model.safetensors"),
-        &[("h", Dtype::F16, vec![2], h), ("b", Dtype::BF16, vec![2], b), ("f", Dtype::F32, vec![2], f32_bytes(&[7.0, 8.0]))],
+        &[
+            ("h", Dtype::F16, vec![2], h),
+            ("b", Dtype::BF16, vec![2], b),
+            ("f", Dtype::F32, vec![2], f32_bytes(&[7.0, 8.0])),
+        ],
     );
     let ck = Checkpoint::open(&d).unwrap();
     assert_eq!(ck.f32("h", &[2]).unwrap().as_slice(), &[1.5, -2.0]);
@@ -140,13 +147,21 @@ fn f16_and_bf16_convert_and_aligned_f32_is_zero_copy() {
 fn sharded_index_errors_name_the_shard() {
     let d = tmpdir("shards");
     write(&d.join("a.safetensors"), &[("x", Dtype::F32, vec![1], f32_bytes(&[1.0]))]);
-    std::fs::write(d.join("model.safetensors.index.json"), r#"{"weight_map": {"x": "a.safetensors", "y": "b.safetensors"}}"#).unwrap();
+    std::fs::write(
+        d.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"x": "a.safetensors", "y": "b.safetensors"}}"#,
+    )
+    .unwrap();
     let m = msg(Checkpoint::open(&d));
     assert!(m.contains("model.safetensors.index.json") && m.contains("`b.safetensors`"), "{m}");
     write(&d.join("b.safetensors"), &[("z", Dtype::F32, vec![1], f32_bytes(&[1.0]))]);
     let m = msg(Checkpoint::open(&d));
     assert!(m.contains("`y`") && m.contains("b.safetensors"), "{m}");
-    std::fs::write(d.join("model.safetensors.index.json"), r#"{"weight_map": {"x": "a.safetensors", "z": "b.safetensors"}}"#).unwrap();
+    std::fs::write(
+        d.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"x": "a.safetensors", "z": "b.safetensors"}}"#,
+    )
+    .unwrap();
     let ck = Checkpoint::open(&d).unwrap();
     assert!(ck.contains("x") && ck.contains("z"));
 }

@@ -9,8 +9,9 @@ pub const PRIMITIVES: [&str; 12] =
     ["Open", "Close", "Pick", "Place", "Pour", "Stir", "TurnOn", "TurnOff", "Wipe", "Cut", "Scoop", "Squeeze"];
 
 /// Prepositions that separate the object from the place.
-const PREPOSITIONS: &[&str] =
-    &["on", "onto", "in", "into", "inside", "to", "from", "with", "under", "over", "at", "off", "above", "beside", "next"];
+const PREPOSITIONS: &[&str] = &[
+    "on", "onto", "in", "into", "inside", "to", "from", "with", "under", "over", "at", "off", "above", "beside", "next",
+];
 
 /// One micro-step.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize)]
@@ -41,7 +42,9 @@ fn parse_step(s: &str) -> Step {
     let words: Vec<&str> = s.split_whitespace().collect();
     // "turn on stove" / "turnon stove" / "TurnOn stove".
     let (action, rest) = match words.as_slice() {
-        [a, b, rest @ ..] if a.eq_ignore_ascii_case("turn") && (b.eq_ignore_ascii_case("on") || b.eq_ignore_ascii_case("off")) => {
+        [a, b, rest @ ..]
+            if a.eq_ignore_ascii_case("turn") && (b.eq_ignore_ascii_case("on") || b.eq_ignore_ascii_case("off")) =>
+        {
             (format!("turn{b}"), rest)
         }
         [a, rest @ ..] => (a.to_string(), rest),
@@ -50,7 +53,9 @@ fn parse_step(s: &str) -> Step {
     let canon = PRIMITIVES.iter().find(|p| p.eq_ignore_ascii_case(&action.replace(['_', '-'], "")));
     let split = rest.iter().position(|w| PREPOSITIONS.contains(&w.to_ascii_lowercase().as_str()));
     let (object, preposition, place) = match split {
-        Some(i) if i + 1 < rest.len() => (rest[..i].join(" "), Some(rest[i].to_string()), Some(rest[i + 1..].join(" "))),
+        Some(i) if i + 1 < rest.len() => {
+            (rest[..i].join(" "), Some(rest[i].to_string()), Some(rest[i + 1..].join(" ")))
+        }
         _ => (rest.join(" "), None, None),
     };
     Step { action: canon.map_or(action, |p| p.to_string()), object, preposition, place, known: canon.is_some() }
@@ -64,7 +69,10 @@ mod tests {
     fn parses_the_paper_example() {
         let steps = parse_actions("pick fish, place fish on paper towel");
         assert_eq!(steps.len(), 2);
-        assert_eq!(steps[0], Step { action: "Pick".into(), object: "fish".into(), preposition: None, place: None, known: true });
+        assert_eq!(
+            steps[0],
+            Step { action: "Pick".into(), object: "fish".into(), preposition: None, place: None, known: true }
+        );
         assert_eq!(steps[1].action, "Place");
         assert_eq!(steps[1].place.as_deref(), Some("paper towel"));
         assert_eq!(steps[1].preposition.as_deref(), Some("on"));

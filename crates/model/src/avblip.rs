@@ -5,8 +5,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use avblip_loader::{read_json, Checkpoint, LoadError, VarBuilder};
-use avblip_tensor::{ops, Buffer};
+use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
+use avblip_tensor::{Buffer, ops};
 use avblip_tokenizer::Tokenizer;
 use serde::Deserialize;
 
@@ -201,12 +201,18 @@ impl AvblipModel {
     /// Loads a model directory (config.json, safetensors, tokenizer files).
     pub fn from_dir(dir: &Path) -> Result<Self, ModelError> {
         if !dir.is_dir() {
-            return Err(LoadError::NotFound { path: dir.to_path_buf(), what: "model directory does not exist".into() }.into());
+            return Err(
+                LoadError::NotFound { path: dir.to_path_buf(), what: "model directory does not exist".into() }.into()
+            );
         }
         let cfg_path = dir.join("config.json");
         let config: AvblipConfig = read_json(&cfg_path)?;
         if config.model_type != "avblip" {
-            return Err(LoadError::config(&cfg_path, format!("model_type is \"{}\", expected \"avblip\"", config.model_type)).into());
+            return Err(LoadError::config(
+                &cfg_path,
+                format!("model_type is \"{}\", expected \"avblip\"", config.model_type),
+            )
+            .into());
         }
         config.qformer_config.validate(&cfg_path, "qformer_config")?;
         config.text_config.validate(&cfg_path)?;
@@ -225,7 +231,11 @@ impl AvblipModel {
             Fusion::validate(&c.fusion, config.qformer_config.hidden_size, &cfg_path)?;
             ContextSpec::parse(&c.spec).map_err(|e| LoadError::config(&cfg_path, format!("context.spec: {e}")))?;
             if c.qformer_config.hidden_size != config.qformer_config.hidden_size {
-                return Err(LoadError::config(&cfg_path, "the two Q-formers must have the same hidden_size (they are fused)").into());
+                return Err(LoadError::config(
+                    &cfg_path,
+                    "the two Q-formers must have the same hidden_size (they are fused)",
+                )
+                .into());
             }
         }
         let tokenizer = Tokenizer::from_dir(dir).map_err(|e| ModelError::Input(format!("{}: {e}", dir.display())))?;
@@ -294,10 +304,17 @@ impl AvblipModel {
         task: Task,
     ) -> Result<(Prefix, Stages, Vec<String>), ModelError> {
         let mut warnings = Vec::new();
-        let clip = video.clips.get(c).ok_or_else(|| ModelError::Input(format!("clip {c} is not in {}", video.path.display())))?;
+        let clip = video
+            .clips
+            .get(c)
+            .ok_or_else(|| ModelError::Input(format!("clip {c} is not in {}", video.path.display())))?;
         let clip = clip.as_ref().map_err(|e| ModelError::Input(e.to_string()))?;
         if !self.supports(task) {
-            return Err(ModelError::Input(format!("this model was trained for `{}`, not `{}`", self.config.task, task.name())));
+            return Err(ModelError::Input(format!(
+                "this model was trained for `{}`, not `{}`",
+                self.config.task,
+                task.name()
+            )));
         }
         let (nq, hq) = (self.config.num_query_tokens, self.config.qformer_config.hidden_size);
         let d = self.config.encoder_hidden_size;

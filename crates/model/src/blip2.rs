@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use avblip_loader::{read_json, Checkpoint, LoadError, VarBuilder};
+use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
 use avblip_tensor::Buffer;
 use serde::Deserialize;
 
@@ -93,13 +93,25 @@ impl Blip2Model {
 
     /// `[projected queries ; embed(prompt_ids)]` for `image_embeds` `[s, width]`;
     /// `prompt_ids` should start with BOS.
-    pub fn prefix(&self, image_embeds: &[f32], s: usize, prompt_ids: &[u32]) -> Result<(Prefix, Blip2Stages), ModelError> {
+    pub fn prefix(
+        &self,
+        image_embeds: &[f32],
+        s: usize,
+        prompt_ids: &[u32],
+    ) -> Result<(Prefix, Blip2Stages), ModelError> {
         let w = self.encoder_width();
         if s == 0 || image_embeds.len() != s * w {
-            return Err(ModelError::Input(format!("image_embeds must be [S ≥ 1, {w}], got {} values for S = {s}", image_embeds.len())));
+            return Err(ModelError::Input(format!(
+                "image_embeds must be [S ≥ 1, {w}], got {} values for S = {s}",
+                image_embeds.len()
+            )));
         }
         if let Some(i) = image_embeds.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::Input(format!("image_embeds has a non-finite value at row {}, column {}", i / w, i % w)));
+            return Err(ModelError::Input(format!(
+                "image_embeds has a non-finite value at row {}, column {}",
+                i / w,
+                i % w
+            )));
         }
         let qformer_out = self.qformer.forward(self.queries.as_slice(), self.nq, image_embeds, s);
         let projected = self.language_projection.forward(&qformer_out, self.nq);

@@ -74,7 +74,12 @@ impl ContextSpec {
         if !seen_zero {
             return Err(err("the current clip 0 must be part of the spec".into()));
         }
-        Ok(ContextSpec { offsets, all_before, all_after, text: spec.split(',').map(str::trim).collect::<Vec<_>>().join(",") })
+        Ok(ContextSpec {
+            offsets,
+            all_before,
+            all_after,
+            text: spec.split(',').map(str::trim).collect::<Vec<_>>().join(","),
+        })
     }
 
     /// True for the baseline `0`: no context branch.

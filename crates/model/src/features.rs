@@ -110,20 +110,29 @@ fn read(file: &SafetensorsFile, c: usize, what: &str, dim: usize) -> Result<Opti
     };
     let data = file.f32(&name).expect("present").map_err(|e| err(e.to_string()))?.as_slice().to_vec();
     if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-        return Err(err(format!("tensor `{name}` has a non-finite value ({}) at frame {}, feature {}", data[i], i / dim.max(1), i % dim.max(1))));
+        return Err(err(format!(
+            "tensor `{name}` has a non-finite value ({}) at frame {}, feature {}",
+            data[i],
+            i / dim.max(1),
+            i % dim.max(1)
+        )));
     }
     Ok(Some((data, t)))
 }
 
 fn read_clip(file: &SafetensorsFile, c: usize, m: &Modalities) -> Result<ClipFeatures, ClipError> {
     let err = |msg: String| ClipError { clip: c, msg };
-    let (video, tv) = read(file, c, "video", m.video_dim)?.ok_or_else(|| err(format!("tensor `clip.{c}.video` is missing")))?;
+    let (video, tv) =
+        read(file, c, "video", m.video_dim)?.ok_or_else(|| err(format!("tensor `clip.{c}.video` is missing")))?;
     if tv == 0 {
         return Err(err(format!("tensor `clip.{c}.video` has zero frames")));
     }
-    let (image, ti) = read(file, c, "image", m.image_dim)?.ok_or_else(|| err(format!("tensor `clip.{c}.image` is missing")))?;
+    let (image, ti) =
+        read(file, c, "image", m.image_dim)?.ok_or_else(|| err(format!("tensor `clip.{c}.image` is missing")))?;
     if ti != tv {
-        return Err(err(format!("tensor `clip.{c}.image` has {ti} frames but `clip.{c}.video` has {tv}; they are concatenated per frame")));
+        return Err(err(format!(
+            "tensor `clip.{c}.image` has {ti} frames but `clip.{c}.video` has {tv}; they are concatenated per frame"
+        )));
     }
     let w = m.video_dim + m.image_dim;
     let mut visual = Vec::with_capacity(tv * w);

@@ -8,8 +8,8 @@
 //! ```
 
 use avblip_loader::{LoadError, VarBuilder};
-use avblip_tensor::attention::{attention, AttnDims, Mask};
-use avblip_tensor::{ops, Buffer};
+use avblip_tensor::attention::{AttnDims, Mask, attention};
+use avblip_tensor::{Buffer, ops};
 use serde::Deserialize;
 
 use crate::nn::{LayerNorm, Linear, Weight};
@@ -109,11 +109,17 @@ impl Fusion {
 
     /// Checks the config; `path` names the file in errors.
     pub fn validate(config: &FusionConfig, d: usize, path: &std::path::Path) -> Result<(), LoadError> {
-        if config.num_heads == 0 || d % config.num_heads != 0 {
-            return Err(LoadError::config(path, format!("context.fusion.num_heads {} does not divide width {d}", config.num_heads)));
+        if config.num_heads == 0 || !d.is_multiple_of(config.num_heads) {
+            return Err(LoadError::config(
+                path,
+                format!("context.fusion.num_heads {} does not divide width {d}", config.num_heads),
+            ));
         }
         if config.activation != "relu" && config.activation != "gelu" {
-            return Err(LoadError::config(path, format!("context.fusion.activation \"{}\" (expected relu or gelu)", config.activation)));
+            return Err(LoadError::config(
+                path,
+                format!("context.fusion.activation \"{}\" (expected relu or gelu)", config.activation),
+            ));
         }
         Ok(())
     }

@@ -73,7 +73,7 @@ impl Prefix {
 
     /// A prefix of embeddings only (`generate(inputs_embeds=…)`).
     pub fn from_embeds(embeds: Vec<f32>, embed_dim: usize) -> Self {
-        let len = if embed_dim == 0 { 0 } else { embeds.len() / embed_dim };
+        let len = embeds.len().checked_div(embed_dim).unwrap_or(0);
         Prefix { embeds, len, prompt_ids: Vec::new() }
     }
 }
@@ -100,7 +100,12 @@ pub fn ids_from_json(v: Option<&serde_json::Value>) -> Vec<u32> {
 
 /// Generates from `prefix`: greedy when `cfg.num_beams == 1`, else beam
 /// search. Runs in the current rayon pool.
-pub fn generate(model: &OptModel, prefix: &Prefix, cfg: &GenerationConfig, record_logits: bool) -> Result<GenerateOutput, ModelError> {
+pub fn generate(
+    model: &OptModel,
+    prefix: &Prefix,
+    cfg: &GenerationConfig,
+    record_logits: bool,
+) -> Result<GenerateOutput, ModelError> {
     let e = model.embed_dim();
     if prefix.len == 0 {
         return Err(ModelError::Input("empty prompt: give at least one token or embedding".into()));
@@ -161,7 +166,12 @@ fn check_finite(logits: &[f32], step: usize) -> Result<(), ModelError> {
     if logits.iter().all(|v| v.is_finite()) { Ok(()) } else { Err(ModelError::NonFinite { step }) }
 }
 
-fn greedy(model: &OptModel, prefix: &Prefix, cfg: &GenerationConfig, record: bool) -> Result<GenerateOutput, ModelError> {
+fn greedy(
+    model: &OptModel,
+    prefix: &Prefix,
+    cfg: &GenerationConfig,
+    record: bool,
+) -> Result<GenerateOutput, ModelError> {
     let mut cache = model.new_cache(1, prefix.len + cfg.max_new_tokens);
     let mut logits = model.forward(&prefix.embeds, 1, prefix.len, &mut cache, false, None)?;
     let mut seq = prefix.prompt_ids.clone();
@@ -197,6 +207,8 @@ fn top_k(scores: &[f32], k: usize) -> Vec<(f32, usize)> {
     // A bounded selection: keep the k best seen so far, sorted.
     let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
     for (i, &s) in scores.iter().enumerate() {
+        // Negated on purpose: a NaN score is never kept.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if best.len() == k && !(s > best[k - 1].0) {
             continue;
         }
@@ -251,8 +263,10 @@ fn beam_search(model: &OptModel, prefix: &Prefix, cfg: &GenerationConfig) -> Res
             }
         }
         // (2) the top 2K.
-        let top: Vec<Cand> =
-            top_k(&cand, keep).into_iter().map(|(score, i)| Cand { score, beam: i / v, token: (i % v) as u32 }).collect();
+        let top: Vec<Cand> = top_k(&cand, keep)
+            .into_iter()
+            .map(|(score, i)| Cand { score, beam: i / v, token: (i % v) as u32 })
+            .collect();
         let at_max = generated + 1 >= max_new;
         let hits: Vec<bool> = top.iter().map(|c| at_max || cfg.eos_token_ids.contains(&c.token)).collect();
         // (3) next running beams: best K that did not stop (stopped ones pushed down by 1e9).

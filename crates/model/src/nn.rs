@@ -3,7 +3,7 @@
 
 use avblip_loader::{LoadError, VarBuilder};
 use avblip_tensor::quant::{self, QMatrix, QuantScheme};
-use avblip_tensor::{matmul, ops, Buffer, Bytes};
+use avblip_tensor::{Buffer, Bytes, matmul, ops};
 
 /// `__metadata__` key prefix marking a packed (quantized) weight: `quant:{name}` = scheme.
 pub const QUANT_KEY: &str = "quant:";
@@ -36,14 +36,20 @@ impl Weight {
             return Ok(Weight::F32(vb.get(name, &[n, k])?));
         };
         let path = ck.locate(&full).map(|(f, _)| f.path().to_path_buf()).unwrap_or_default();
-        let bad = |msg: String| LoadError::Corrupt { path: path.clone(), msg: format!("packed weight `{full}`: {msg}") };
+        let bad =
+            |msg: String| LoadError::Corrupt { path: path.clone(), msg: format!("packed weight `{full}`: {msg}") };
         let scheme = QuantScheme::parse(scheme).map_err(|e| bad(e.to_string()))?;
         let (data, _, _) = ck.raw(&full)?;
-        let scales = if scheme.scale_bytes(n, k) > 0 { ck.raw(&format!("{full}{SCALES_SUFFIX}"))?.0 } else { Bytes::owned(&[]) };
+        let scales =
+            if scheme.scale_bytes(n, k) > 0 { ck.raw(&format!("{full}{SCALES_SUFFIX}"))?.0 } else { Bytes::owned(&[]) };
         // Validate once (lengths, group rules); keep an aligned copy if the file's bytes are not.
-        let view = QMatrix::from_bytes(scheme, n, k, data.as_slice(), scales.as_slice()).map_err(|e| bad(e.to_string()))?;
-        let (data, scales) =
-            if view.is_borrowed() { (data, scales) } else { (Bytes::owned(data.as_slice()), Bytes::owned(scales.as_slice())) };
+        let view =
+            QMatrix::from_bytes(scheme, n, k, data.as_slice(), scales.as_slice()).map_err(|e| bad(e.to_string()))?;
+        let (data, scales) = if view.is_borrowed() {
+            (data, scales)
+        } else {
+            (Bytes::owned(data.as_slice()), Bytes::owned(scales.as_slice()))
+        };
         Ok(Weight::Packed { scheme, data, scales })
     }
 
@@ -85,7 +91,9 @@ impl Weight {
     pub fn matmul(&self, x: &[f32], m: usize, k: usize, bias: Option<&[f32]>, n: usize, y: &mut [f32]) {
         match self {
             Weight::F32(w) => matmul::linear(x, m, k, w.as_slice(), bias, n, y),
-            Weight::Packed { .. } => quant::matmul_q(&x[..m * k], &self.view(n, k).expect("packed"), bias, &mut y[..m * n], m),
+            Weight::Packed { .. } => {
+                quant::matmul_q(&x[..m * k], &self.view(n, k).expect("packed"), bias, &mut y[..m * n], m)
+            }
         }
     }
 }
@@ -144,7 +152,8 @@ pub struct LayerNorm {
 impl LayerNorm {
     /// Loads `{prefix}.weight` and `{prefix}.bias` (`affine`), or none.
     pub fn load(vb: &VarBuilder<'_>, d: usize, eps: f32, affine: bool) -> Result<Self, LoadError> {
-        let (weight, bias) = if affine { (Some(vb.get("weight", &[d])?), Some(vb.get("bias", &[d])?)) } else { (None, None) };
+        let (weight, bias) =
+            if affine { (Some(vb.get("weight", &[d])?), Some(vb.get("bias", &[d])?)) } else { (None, None) };
         Ok(LayerNorm { weight, bias, d, eps })
     }
 

@@ -13,13 +13,13 @@
 
 use std::path::{Path, PathBuf};
 
-use avblip_loader::{read_json, Checkpoint, LoadError, VarBuilder};
-use avblip_tensor::attention::{attention, AttnDims, Mask};
-use avblip_tensor::{ops, Buffer};
+use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
+use avblip_tensor::attention::{AttnDims, Mask, attention};
+use avblip_tensor::{Buffer, ops};
 use serde::Deserialize;
 
-use crate::nn::{LayerNorm, Linear, Weight};
 use crate::ModelError;
+use crate::nn::{LayerNorm, Linear, Weight};
 
 /// `config.json` of an OPT model (HF `OPTConfig`, with its defaults).
 #[derive(Clone, Debug, Deserialize)]
@@ -137,14 +137,17 @@ impl OptConfig {
         {
             return err(format!("model_type is \"{t}\"; this loader reads OPT models (\"opt\")"));
         }
-        if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
+        if self.num_attention_heads == 0 || !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             return err(format!(
                 "hidden_size {} is not divisible by num_attention_heads {}",
                 self.hidden_size, self.num_attention_heads
             ));
         }
         if self.activation_function != "relu" {
-            return err(format!("activation_function \"{}\" is not supported (OPT uses \"relu\")", self.activation_function));
+            return err(format!(
+                "activation_function \"{}\" is not supported (OPT uses \"relu\")",
+                self.activation_function
+            ));
         }
         if self.vocab_size == 0 || self.hidden_size == 0 || self.max_position_embeddings == 0 {
             return err("vocab_size, hidden_size and max_position_embeddings must be positive".into());
@@ -195,11 +198,17 @@ impl OptModel {
     /// the safetensors weights.
     pub fn from_dir(dir: &Path) -> Result<(Self, Checkpoint), ModelError> {
         if !dir.is_dir() {
-            return Err(LoadError::NotFound { path: dir.to_path_buf(), what: "model directory does not exist".into() }.into());
+            return Err(
+                LoadError::NotFound { path: dir.to_path_buf(), what: "model directory does not exist".into() }.into()
+            );
         }
         let cfg_path = dir.join("config.json");
         if !cfg_path.is_file() {
-            return Err(LoadError::NotFound { path: dir.to_path_buf(), what: "no config.json in the model directory".into() }.into());
+            return Err(LoadError::NotFound {
+                path: dir.to_path_buf(),
+                what: "no config.json in the model directory".into(),
+            }
+            .into());
         }
         let config: OptConfig = read_json(&cfg_path)?;
         config.validate(&cfg_path)?;
@@ -234,7 +243,8 @@ impl OptModel {
         let c = &config;
         let (h, e, f) = (c.hidden_size, c.embed_dim(), c.ffn_dim);
         let embed_tokens = Weight::load(&vb.pp("embed_tokens"), "weight", c.vocab_size, e)?;
-        let embed_positions = vb.pp("embed_positions").get("weight", &[c.max_position_embeddings + POSITION_OFFSET, h])?;
+        let embed_positions =
+            vb.pp("embed_positions").get("weight", &[c.max_position_embeddings + POSITION_OFFSET, h])?;
         let (project_in, project_out) = if e != h {
             (
                 Some(Linear::load(&vb.pp("project_in"), e, h, false)?),
@@ -299,7 +309,10 @@ impl OptModel {
             .iter()
             .map(|l| lin(&l.q_proj) + lin(&l.k_proj) + lin(&l.v_proj) + lin(&l.out_proj) + lin(&l.fc1) + lin(&l.fc2))
             .sum();
-        layers + self.lm_head.bytes() + self.project_in.as_ref().map_or(0, lin) + self.project_out.as_ref().map_or(0, lin)
+        layers
+            + self.lm_head.bytes()
+            + self.project_in.as_ref().map_or(0, lin)
+            + self.project_out.as_ref().map_or(0, lin)
     }
 
     /// The storage scheme of the decoder's largest matrices (`fc1` of layer 0).
@@ -372,7 +385,10 @@ impl OptModel {
             return Err(ModelError::Input(format!("batch of {b} sequences but the cache holds {}", cache.batch)));
         }
         if past + t > cache.capacity || past + t > c.max_position_embeddings {
-            return Err(ModelError::TooLong { positions: past + t, max: cache.capacity.min(c.max_position_embeddings) });
+            return Err(ModelError::TooLong {
+                positions: past + t,
+                max: cache.capacity.min(c.max_position_embeddings),
+            });
         }
         let rows = b * t;
         // Token embeddings (+ project_in) + learned positions (offset 2).
@@ -435,7 +451,7 @@ impl OptModel {
         // Final LayerNorm, project_out, then the (tied) head.
         let keep: Vec<usize> = if all_logits { (0..rows).collect() } else { (0..b).map(|s| s * t + t - 1).collect() };
         let mut last = Vec::with_capacity(keep.len() * h);
-        if let Some(hs) = hidden.as_deref_mut() {
+        if let Some(hs) = hidden {
             let mut y = x.clone();
             if let Some(ln) = &self.final_layer_norm {
                 ln.forward(&mut y);

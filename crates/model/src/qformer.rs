@@ -14,7 +14,7 @@
 //! self and encoder masks are all ones and contribute nothing.
 
 use avblip_loader::{LoadError, VarBuilder};
-use avblip_tensor::attention::{attention, AttnDims, Mask};
+use avblip_tensor::attention::{AttnDims, Mask, attention};
 use avblip_tensor::ops;
 use serde::Deserialize;
 
@@ -78,8 +78,11 @@ impl QFormerConfig {
     /// Checks what the forward pass relies on; `what` names the config in errors.
     pub fn validate(&self, path: &std::path::Path, what: &str) -> Result<(), LoadError> {
         let bad = |m: String| Err(LoadError::config(path, format!("{what}: {m}")));
-        if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
-            return bad(format!("hidden_size {} not divisible by num_attention_heads {}", self.hidden_size, self.num_attention_heads));
+        if self.num_attention_heads == 0 || !self.hidden_size.is_multiple_of(self.num_attention_heads) {
+            return bad(format!(
+                "hidden_size {} not divisible by num_attention_heads {}",
+                self.hidden_size, self.num_attention_heads
+            ));
         }
         if self.hidden_act != "gelu" {
             return bad(format!("hidden_act \"{}\" is not supported (BLIP-2 uses \"gelu\")", self.hidden_act));

@@ -27,7 +27,11 @@ enum Repr {
     Owned(Arc<Vec<f32>>),
     /// `len` f32 values at byte `offset` of `src`; checked 4-byte aligned and
     /// in bounds at construction.
-    Shared { src: Arc<dyn ByteSource>, offset: usize, len: usize },
+    Shared {
+        src: Arc<dyn ByteSource>,
+        offset: usize,
+        len: usize,
+    },
 }
 
 impl Buffer {

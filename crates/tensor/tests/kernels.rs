@@ -1,9 +1,9 @@
 //! Every kernel against its scalar reference twin, over awkward sizes.
 
-use avblip_tensor::attention::{attention, attention_ref, AttnDims, Mask};
-use avblip_tensor::matmul::{linear, linear_ref, COL_BLOCK};
-use avblip_tensor::ops::*;
 use avblip_tensor::ThreadPool;
+use avblip_tensor::attention::{AttnDims, Mask, attention, attention_ref};
+use avblip_tensor::matmul::{COL_BLOCK, linear, linear_ref};
+use avblip_tensor::ops::*;
 
 /// Small deterministic generator (xorshift) so tests need no rand crate.
 struct Rng(u64);
@@ -23,6 +23,8 @@ fn assert_close(got: &[f32], want: &[f32], atol: f32, rtol: f32, what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: lengths differ");
     let mut bad = Vec::new();
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        // Negated on purpose: NaN must count as a mismatch.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !((g - w).abs() <= atol + rtol * w.abs()) {
             bad.push((i, g, w));
         }
@@ -78,7 +80,9 @@ fn linear_is_bitwise_identical_at_1_and_2_threads() {
 fn attention_matches_reference() {
     let pool = ThreadPool::new(2).unwrap();
     let mut rng = Rng(3);
-    for &(lq, lk, heads, d) in &[(1, 1, 1, 1), (1, 17, 4, 8), (5, 5, 2, 7), (32, 100, 12, 64), (3, 9, 3, 13), (0, 4, 2, 4), (2, 0, 2, 4)] {
+    for &(lq, lk, heads, d) in
+        &[(1, 1, 1, 1), (1, 17, 4, 8), (5, 5, 2, 7), (32, 100, 12, 64), (3, 9, 3, 13), (0, 4, 2, 4), (2, 0, 2, 4)]
+    {
         let w = heads * d;
         let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
         let bias: Vec<f32> = (0..lk).map(|j| if j % 3 == 1 { f32::MIN } else { 0.1 * j as f32 }).collect();
@@ -145,7 +149,7 @@ fn gelu_is_the_erf_variant() {
     // torch.nn.functional.gelu(torch.tensor([1.0, -0.5, 3.0], dtype=torch.float64))
     let mut x = [1.0f32, -0.5, 3.0];
     gelu(&mut x);
-    let want = [0.8413447460685429f32, -0.15426876936299347, 2.9959502038438135];
+    let want = [0.841_344_8_f32, -0.154_268_77, 2.995_950_2];
     assert_close(&x, &want, 0.0, 1e-7, "gelu values");
     // The tanh approximation differs here by ~1.6e-4 — enough to tell them apart.
     assert!((gelu_ref(1.0) - 0.841192f32).abs() > 1e-4);

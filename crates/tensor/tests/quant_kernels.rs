@@ -10,9 +10,7 @@
 //! dequantizes bit-identically and runs the same faer product, so there the
 //! kernels must agree bit for bit.
 
-use avblip_tensor::quant::{
-    GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, available_kernels, matmul_q_with,
-};
+use avblip_tensor::quant::{GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, available_kernels, matmul_q_with};
 
 /// Small deterministic RNG (xorshift64*) with a Box–Muller Gaussian.
 struct Rng(u64);
@@ -57,9 +55,7 @@ fn groups(scheme: QuantScheme, k: usize) -> usize {
 
 /// `Σ_j |w[r][j] · x[i][j]|` in f64, for the tolerance.
 fn abs_dot(wf: &[f32], x: &[f32], k: usize, i: usize, r: usize) -> f64 {
-    (0..k)
-        .map(|j| (wf[r * k + j] as f64 * x[i * k + j] as f64).abs())
-        .sum()
+    (0..k).map(|j| (wf[r * k + j] as f64 * x[i * k + j] as f64).abs()).sum()
 }
 
 #[test]
@@ -70,9 +66,7 @@ fn every_kernel_matches_scalar_twin() {
     let mut rng = Rng(0x5eed);
     let mut cases = 0;
     for scheme in SCHEMES {
-        for k in [
-            0usize, 1, 7, 15, 16, 17, 31, 32, 33, 63, 64, 100, 128, 192, 320,
-        ] {
+        for k in [0usize, 1, 7, 15, 16, 17, 31, 32, 33, 63, 64, 100, 128, 192, 320] {
             if scheme.validate(k).is_err() {
                 continue;
             }
@@ -89,20 +83,14 @@ fn every_kernel_matches_scalar_twin() {
                     // The scalar twin itself against the f64 definition.
                     for i in 0..m {
                         for r in 0..n {
-                            let exact: f64 = (0..k)
-                                .map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64)
-                                .sum::<f64>()
+                            let exact: f64 = (0..k).map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64).sum::<f64>()
                                 + bias.map_or(0.0, |b| b[r] as f64);
                             let tol = (k + 2 * groups(scheme, k) + 2) as f64
                                 * f32::EPSILON as f64
-                                * (abs_dot(&wf, &x, k, i, r)
-                                    + bias.map_or(0.0, |b| b[r].abs() as f64))
+                                * (abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64))
                                 + 1e-30;
                             let got = want[i * n + r] as f64;
-                            assert!(
-                                (got - exact).abs() <= tol,
-                                "scalar {scheme} m={m} n={n} k={k}: {got} vs {exact}"
-                            );
+                            assert!((got - exact).abs() <= tol, "scalar {scheme} m={m} n={n} k={k}: {got} vs {exact}");
                         }
                     }
                     for &kind in &kernels {
@@ -111,14 +99,8 @@ fn every_kernel_matches_scalar_twin() {
                         matmul_q_with(kernel, &x, &q, bias, &mut got, m);
                         let name = kernel.name(scheme);
                         if m > GEMV_MAX_M {
-                            let same = got
-                                .iter()
-                                .zip(&want)
-                                .all(|(a, b)| a.to_bits() == b.to_bits());
-                            assert!(
-                                same,
-                                "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical"
-                            );
+                            let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(same, "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical");
                             continue;
                         }
                         for i in 0..m {
@@ -126,8 +108,7 @@ fn every_kernel_matches_scalar_twin() {
                                 let (a, b) = (got[i * n + r], want[i * n + r]);
                                 let tol = (k + groups(scheme, k) + 2) as f64
                                     * f32::EPSILON as f64
-                                    * (abs_dot(&wf, &x, k, i, r)
-                                        + bias.map_or(0.0, |b| b[r].abs() as f64));
+                                    * (abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64));
                                 assert!(
                                     ((a - b) as f64).abs() <= tol,
                                     "{name} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs scalar {b} (tol {tol:e})"
@@ -170,11 +151,7 @@ fn rel_errors(scheme: QuantScheme, n: usize, k: usize, rng: &mut Rng) -> (f64, f
     let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
     let wf = q.to_f32();
     let rel = |a: &[f32], b: &[f32]| {
-        let num: f64 = a
-            .iter()
-            .zip(b)
-            .map(|(&a, &b)| ((a - b) as f64).powi(2))
-            .sum();
+        let num: f64 = a.iter().zip(b).map(|(&a, &b)| ((a - b) as f64).powi(2)).sum();
         let den: f64 = b.iter().map(|&b| (b as f64).powi(2)).sum();
         (num / den).sqrt()
     };
@@ -202,11 +179,7 @@ fn quantization_error_bounds() {
         let (we, ye) = rel_errors(scheme, n, k, &mut rng);
         eprintln!("{scheme}: weight rel err {we:.5}, output rel err {ye:.5}");
         assert!(we < bound, "{scheme}: weight rel err {we} >= {bound}");
-        assert!(
-            ye < 1.5 * bound,
-            "{scheme}: output rel err {ye} >= {}",
-            1.5 * bound
-        );
+        assert!(ye < 1.5 * bound, "{scheme}: output rel err {ye} >= {}", 1.5 * bound);
     }
     let (we, _) = rel_errors(QuantScheme::F32, 8, 64, &mut rng);
     assert_eq!(we, 0.0);
@@ -218,15 +191,8 @@ fn bitwise_identical_for_1_and_2_threads() {
     let (n, k) = (517, 256);
     let w = rng.vec(n * k);
     let bias = rng.vec(n);
-    let pools: Vec<rayon::ThreadPool> = [1, 2]
-        .iter()
-        .map(|&t| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(t)
-                .build()
-                .unwrap()
-        })
-        .collect();
+    let pools: Vec<rayon::ThreadPool> =
+        [1, 2].iter().map(|&t| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap()).collect();
     for scheme in SCHEMES {
         let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
         for &kind in &available_kernels() {
@@ -264,8 +230,7 @@ fn misaligned_view_matches_owned() {
         let mut buf = vec![0u8; d.len() + s.len() + 2];
         buf[1..1 + d.len()].copy_from_slice(&d);
         buf[2 + d.len()..].copy_from_slice(&s);
-        let v =
-            QMatrix::from_bytes(scheme, n, k, &buf[1..1 + d.len()], &buf[2 + d.len()..]).unwrap();
+        let v = QMatrix::from_bytes(scheme, n, k, &buf[1..1 + d.len()], &buf[2 + d.len()..]).unwrap();
         let mut got = vec![0.0; n];
         matmul_q_with(Kernel::best(), &x, &v, None, &mut got, 1);
         assert_eq!(got, want, "{scheme}");

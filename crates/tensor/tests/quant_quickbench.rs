@@ -30,16 +30,9 @@ fn best_secs(reps: usize, mut f: impl FnMut()) -> f64 {
 fn cpu_secs() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
     let after = stat.rsplit_once(')').map_or("", |(_, a)| a);
-    let f: Vec<f64> = after
-        .split_whitespace()
-        .map(|v| v.parse().unwrap_or(0.0))
-        .collect();
+    let f: Vec<f64> = after.split_whitespace().map(|v| v.parse().unwrap_or(0.0)).collect();
     // Fields after the command: state is [0], utime [11], stime [12].
-    if f.len() > 12 {
-        (f[11] + f[12]) / 100.0
-    } else {
-        f64::NAN
-    }
+    if f.len() > 12 { (f[11] + f[12]) / 100.0 } else { f64::NAN }
 }
 
 /// (best wall seconds, best CPU seconds / threads) over `reps` runs.
@@ -59,9 +52,7 @@ fn random(len: usize) -> Vec<f32> {
     let mut s = 0x1234_5678_9abc_def1u64;
     (0..len)
         .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         })
         .collect()
@@ -74,14 +65,11 @@ fn triad_gbs(pool: &rayon::ThreadPool, len: usize) -> f64 {
     let mut a = vec![0.0f32; len];
     let secs = best_secs(10, || {
         pool.install(|| {
-            a.par_chunks_mut(1 << 16)
-                .zip(b.par_chunks(1 << 16))
-                .zip(c.par_chunks(1 << 16))
-                .for_each(|((a, b), c)| {
-                    for i in 0..a.len() {
-                        a[i] = b[i] + 3.0 * c[i];
-                    }
-                })
+            a.par_chunks_mut(1 << 16).zip(b.par_chunks(1 << 16)).zip(c.par_chunks(1 << 16)).for_each(|((a, b), c)| {
+                for i in 0..a.len() {
+                    a[i] = b[i] + 3.0 * c[i];
+                }
+            })
         })
     });
     std::hint::black_box(&a);
@@ -91,14 +79,8 @@ fn triad_gbs(pool: &rayon::ThreadPool, len: usize) -> f64 {
 #[test]
 #[ignore]
 fn quickbench_gemv() {
-    let one = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
-    let two = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let triad = triad_gbs(&two, 1 << 26);
     println!("STREAM triad, 2 threads: {triad:.1} GB/s");
     let schemes = [
@@ -125,9 +107,7 @@ fn quickbench_gemv() {
             let run = |pool: &rayon::ThreadPool, w: &[f32], (n, k): (usize, usize), reps| {
                 let q = QMatrix::quantize(w, n, k, scheme).unwrap();
                 let mut out = vec![0.0f32; n];
-                let secs = best_secs(reps, || {
-                    pool.install(|| matmul_q_with(kernel, &x[..k], &q, None, &mut out, 1))
-                });
+                let secs = best_secs(reps, || pool.install(|| matmul_q_with(kernel, &x[..k], &q, None, &mut out, 1)));
                 q.weight_bytes() as f64 / secs / 1e9
             };
             let cache = run(&one, &ws, small, 200);
@@ -149,18 +129,9 @@ fn quickbench_gemv() {
 fn quickbench_prefill() {
     use faer::linalg::matmul::matmul;
     use faer::{Accum, MatMut, MatRef, Par};
-    let two = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let kernel = Kernel::best();
-    for (m, n, k) in [
-        (64, 2560, 2560),
-        (300, 2560, 2560),
-        (64, 10240, 2560),
-        (32, 3072, 768),
-        (8, 2560, 2560),
-    ] {
+    for (m, n, k) in [(64, 2560, 2560), (300, 2560, 2560), (64, 10240, 2560), (32, 3072, 768), (8, 2560, 2560)] {
         let w = random(n * k);
         let x = random(m * k);
         let mut out = vec![0.0f32; m * n];
@@ -170,20 +141,10 @@ fn quickbench_prefill() {
                 let xm = MatRef::from_row_major_slice(&x, m, k);
                 let wm = MatRef::from_row_major_slice(&w, n, k);
                 let om = MatMut::from_row_major_slice_mut(&mut out, m, n);
-                matmul(
-                    om,
-                    Accum::Replace,
-                    xm,
-                    wm.transpose(),
-                    1.0f32,
-                    Par::rayon(2),
-                );
+                matmul(om, Accum::Replace, xm, wm.transpose(), 1.0f32, Par::rayon(2));
             })
         });
-        println!(
-            "{m}x{n}x{k} faer-f32 whole matrix Par::rayon(2): {:6.1} GFLOP/s",
-            flops / secs / 1e9
-        );
+        println!("{m}x{n}x{k} faer-f32 whole matrix Par::rayon(2): {:6.1} GFLOP/s", flops / secs / 1e9);
         for scheme in [
             QuantScheme::F32,
             QuantScheme::F16,
@@ -192,14 +153,8 @@ fn quickbench_prefill() {
             QuantScheme::Int4 { group: 32 },
         ] {
             let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
-            let secs = best_secs(5, || {
-                two.install(|| matmul_q_with(kernel, &x, &q, None, &mut out, m))
-            });
-            println!(
-                "{m}x{n}x{k} {:<24} {:6.1} GFLOP/s",
-                kernel.name(scheme),
-                flops / secs / 1e9
-            );
+            let secs = best_secs(5, || two.install(|| matmul_q_with(kernel, &x, &q, None, &mut out, m)));
+            println!("{m}x{n}x{k} {:<24} {:6.1} GFLOP/s", kernel.name(scheme), flops / secs / 1e9);
         }
     }
 }
@@ -209,27 +164,18 @@ fn quickbench_prefill() {
 #[test]
 #[ignore]
 fn quickbench_small_m() {
-    let two = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let kernel = Kernel::best();
     let (n, k) = (2560, 2560);
     let w = random(n * k);
-    for scheme in [
-        QuantScheme::F32,
-        QuantScheme::F16,
-        QuantScheme::Int8 { group: 0 },
-        QuantScheme::Int4 { group: 32 },
-    ] {
+    for scheme in [QuantScheme::F32, QuantScheme::F16, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }]
+    {
         let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
         let mut line = format!("{:<24}", kernel.name(scheme));
         for m in [1usize, 2, 4, 6, 8, 12, 16, 24] {
             let x = random(m * k);
             let mut out = vec![0.0f32; m * n];
-            let secs = best_secs(10, || {
-                two.install(|| matmul_q_with(kernel, &x, &q, None, &mut out, m))
-            });
+            let secs = best_secs(10, || two.install(|| matmul_q_with(kernel, &x, &q, None, &mut out, m)));
             line += &format!(" m={m}: {:5.1}", (2 * m * n * k) as f64 / secs / 1e9);
         }
         println!("{line} GFLOP/s");
@@ -242,10 +188,7 @@ fn quickbench_small_m() {
 #[test]
 #[ignore]
 fn quickbench_dram() {
-    let two = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .build()
-        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let triad = triad_gbs(&two, 1 << 27);
     let triad_cpu = {
         let len = 1usize << 27;
@@ -255,22 +198,19 @@ fn quickbench_dram() {
         let (_, cpu) = best_wall_cpu(3, 2.0, || {
             for _ in 0..10 {
                 two.install(|| {
-                    a.par_chunks_mut(1 << 16)
-                        .zip(b.par_chunks(1 << 16))
-                        .zip(c.par_chunks(1 << 16))
-                        .for_each(|((a, b), c)| {
+                    a.par_chunks_mut(1 << 16).zip(b.par_chunks(1 << 16)).zip(c.par_chunks(1 << 16)).for_each(
+                        |((a, b), c)| {
                             for i in 0..a.len() {
                                 a[i] = b[i] + 3.0 * c[i];
                             }
-                        })
+                        },
+                    )
                 })
             }
         });
         (10 * 3 * 4 * len) as f64 / cpu / 1e9
     };
-    println!(
-        "STREAM triad (2 threads, 3 x 512 MiB): {triad:.1} GB/s wall, {triad_cpu:.1} GB/s per CPU-time"
-    );
+    println!("STREAM triad (2 threads, 3 x 512 MiB): {triad:.1} GB/s wall, {triad_cpu:.1} GB/s per CPU-time");
     let kernel = Kernel::best();
     let (n, k) = (10240, 2560);
     let w = random(n * k);

@@ -42,10 +42,7 @@ pub(crate) struct AddedTrie {
 impl AddedTrie {
     /// Builds the trie; a later token with the same content replaces an earlier one.
     pub(crate) fn new(tokens: Vec<AddedToken>) -> AddedTrie {
-        let mut trie = AddedTrie {
-            nodes: vec![Node::default()],
-            tokens: Vec::new(),
-        };
+        let mut trie = AddedTrie { nodes: vec![Node::default()], tokens: Vec::new() };
         for tok in tokens {
             if tok.content.is_empty() {
                 continue;
@@ -140,23 +137,12 @@ mod tests {
     use super::*;
 
     fn tok(content: &str, id: u32) -> AddedToken {
-        AddedToken {
-            content: content.into(),
-            id,
-            special: true,
-            lstrip: false,
-            rstrip: false,
-        }
+        AddedToken { content: content.into(), id, special: true, lstrip: false, rstrip: false }
     }
 
     #[test]
     fn leftmost_longest() {
-        let trie = AddedTrie::new(vec![
-            tok("</s>", 2),
-            tok("<pad>", 1),
-            tok("</s></s>", 9),
-            tok("<", 7),
-        ]);
+        let trie = AddedTrie::new(vec![tok("</s>", 2), tok("<pad>", 1), tok("</s></s>", 9), tok("<", 7)]);
         use Segment::*;
         assert_eq!(trie.split("a</s>b"), [Text("a"), Added(2), Text("b")]);
         assert_eq!(trie.split("</s></s></s>"), [Added(9), Added(2)]);

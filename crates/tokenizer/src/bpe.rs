@@ -63,12 +63,7 @@ impl Bpe {
             map.insert((l, r), (rank as u32, m));
         }
         let symbol_vocab = symbols.iter().map(|s| vocab.get(s).copied()).collect();
-        Bpe {
-            symbols,
-            symbol_vocab,
-            byte_symbol,
-            merges: map,
-        }
+        Bpe { symbols, symbol_vocab, byte_symbol, merges: map }
     }
 
     /// Vocabulary id of an interned symbol.
@@ -150,10 +145,10 @@ impl Bpe {
                     }
                 }
                 let before = syms[pos].prev;
-                if before != NONE {
-                    if let Some(&(rk, _)) = self.merges.get(&(syms[before].id, merged)) {
-                        heap.push(Reverse((rk, before, syms[before].id, merged)));
-                    }
+                if before != NONE
+                    && let Some(&(rk, _)) = self.merges.get(&(syms[before].id, merged))
+                {
+                    heap.push(Reverse((rk, before, syms[before].id, merged)));
                 }
             }
         }
@@ -170,10 +165,7 @@ mod tests {
     use super::*;
 
     fn toy(merges: &[(&str, &str)]) -> Bpe {
-        let merges: Vec<(String, String)> = merges
-            .iter()
-            .map(|(a, b)| (a.to_string(), b.to_string()))
-            .collect();
+        let merges: Vec<(String, String)> = merges.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect();
         Bpe::new(&merges, &HashMap::new())
     }
 

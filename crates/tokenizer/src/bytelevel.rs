@@ -39,11 +39,7 @@ fn is_letter(c: char) -> bool {
     }
     matches!(
         get_general_category(c),
-        G::UppercaseLetter
-            | G::LowercaseLetter
-            | G::TitlecaseLetter
-            | G::ModifierLetter
-            | G::OtherLetter
+        G::UppercaseLetter | G::LowercaseLetter | G::TitlecaseLetter | G::ModifierLetter | G::OtherLetter
     )
 }
 
@@ -53,10 +49,7 @@ fn is_number(c: char) -> bool {
     if c.is_ascii() {
         return c.is_ascii_digit();
     }
-    matches!(
-        get_general_category(c),
-        G::DecimalNumber | G::LetterNumber | G::OtherNumber
-    )
+    matches!(get_general_category(c), G::DecimalNumber | G::LetterNumber | G::OtherNumber)
 }
 
 /// What the pre-tokenizer regex sees in a character.
@@ -131,10 +124,7 @@ impl<'a> PreTokens<'a> {
         let head_class = class(head);
         if head_class != Class::Space {
             let body = &s[skip..];
-            let end = body
-                .char_indices()
-                .find(|&(_, c)| class(c) != head_class)
-                .map_or(body.len(), |(i, _)| i);
+            let end = body.char_indices().find(|&(_, c)| class(c) != head_class).map_or(body.len(), |(i, _)| i);
             return skip + end;
         }
 
@@ -196,16 +186,8 @@ mod tests {
     fn classes() {
         assert!(is_letter('é') && is_letter('日') && is_letter('ʰ') && !is_letter('\u{301}'));
         assert!(is_number('½') && is_number('Ⅻ') && is_number('٣') && !is_number('a'));
-        assert!(
-            is_space('\u{a0}')
-                && is_space('\u{3000}')
-                && is_space('\u{85}')
-                && !is_space('\u{200b}')
-        );
-        assert!(
-            !is_space('\u{1c}'),
-            "Python `regex` \\s is White_Space, unlike str.isspace"
-        );
+        assert!(is_space('\u{a0}') && is_space('\u{3000}') && is_space('\u{85}') && !is_space('\u{200b}'));
+        assert!(!is_space('\u{1c}'), "Python `regex` \\s is White_Space, unlike str.isspace");
     }
 
     /// Class sizes over all code points: those of `tokenizers` 0.23.3 (Oniguruma), which runs

@@ -203,13 +203,12 @@ impl Tokenizer {
     /// BPE-encodes one pre-token (raw text; byte-mapped here).
     fn encode_piece(&self, piece: &str, ids: &mut Vec<u32>) {
         let cacheable = piece.len() <= CACHE_MAX_WORD;
-        if cacheable {
-            if let Ok(cache) = self.cache.read() {
-                if let Some(hit) = cache.get(piece) {
-                    ids.extend_from_slice(hit);
-                    return;
-                }
-            }
+        if cacheable
+            && let Ok(cache) = self.cache.read()
+            && let Some(hit) = cache.get(piece)
+        {
+            ids.extend_from_slice(hit);
+            return;
         }
         let start = ids.len();
         if self.ignore_merges {
@@ -230,13 +229,11 @@ impl Tokenizer {
                 }
             }
         }
-        if cacheable {
-            if let Ok(mut cache) = self.cache.write() {
-                if cache.len() >= CACHE_MAX_ENTRIES {
-                    cache.clear();
-                }
-                cache.insert(piece.to_owned(), ids[start..].to_vec());
+        if cacheable && let Ok(mut cache) = self.cache.write() {
+            if cache.len() >= CACHE_MAX_ENTRIES {
+                cache.clear();
             }
+            cache.insert(piece.to_owned(), ids[start..].to_vec());
         }
     }
 
@@ -271,11 +268,7 @@ impl Tokenizer {
             }
         }
         let text = String::from_utf8_lossy(&bytes).into_owned();
-        if self.clean_up_tokenization_spaces {
-            clean_up_tokenization(&text)
-        } else {
-            text
-        }
+        if self.clean_up_tokenization_spaces { clean_up_tokenization(&text) } else { text }
     }
 
     /// The id of a token string (vocabulary or added token), e.g. `"Ġfish"` or `"</s>"`.
@@ -360,17 +353,11 @@ mod tests {
     fn debug_is_a_summary() {
         let tok = Tokenizer::assemble(Parts::default());
         let s = format!("{tok:?}");
-        assert!(
-            s.starts_with("Tokenizer { vocab_size: 0,") && s.len() < 400,
-            "{s}"
-        );
+        assert!(s.starts_with("Tokenizer { vocab_size: 0,") && s.len() < 400, "{s}");
     }
 
     #[test]
     fn clean_up() {
-        assert_eq!(
-            clean_up_tokenization("Hi , it 's me . Is n't it ?"),
-            "Hi, it's me. Isn't it?"
-        );
+        assert_eq!(clean_up_tokenization("Hi , it 's me . Is n't it ?"), "Hi, it's me. Isn't it?");
     }
 }

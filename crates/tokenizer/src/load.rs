@@ -30,57 +30,33 @@ type Merges = Vec<(String, String)>;
 const GPT2_ENDOFTEXT: &str = "<|endoftext|>";
 
 fn read_text(path: &Path) -> Result<String, TokenizerError> {
-    std::fs::read_to_string(path).map_err(|source| TokenizerError::Io {
-        path: path.to_owned(),
-        source,
-    })
+    std::fs::read_to_string(path).map_err(|source| TokenizerError::Io { path: path.to_owned(), source })
 }
 
 fn read_json(path: &Path) -> Result<Value, TokenizerError> {
     let text = read_text(path)?;
-    serde_json::from_str(&text).map_err(|source| TokenizerError::Json {
-        path: path.to_owned(),
-        source,
-    })
+    serde_json::from_str(&text).map_err(|source| TokenizerError::Json { path: path.to_owned(), source })
 }
 
 fn format_err(path: &Path, message: impl Into<String>) -> TokenizerError {
-    TokenizerError::Format {
-        path: path.to_owned(),
-        message: message.into(),
-    }
+    TokenizerError::Format { path: path.to_owned(), message: message.into() }
 }
 
 /// A short excerpt of a JSON value for error messages.
 fn excerpt(v: &Value) -> String {
     let s = v.to_string();
-    if s.chars().count() > 80 {
-        format!("{}...", s.chars().take(80).collect::<String>())
-    } else {
-        s
-    }
+    if s.chars().count() > 80 { format!("{}...", s.chars().take(80).collect::<String>()) } else { s }
 }
 
 fn as_id(path: &Path, what: &str, v: &Value) -> Result<u32, TokenizerError> {
-    v.as_u64()
-        .filter(|&n| n < MAX_ID)
-        .map(|n| n as u32)
-        .ok_or_else(|| {
-            format_err(
-                path,
-                format!(
-                    "{what}: expected a token id (unsigned integer below {MAX_ID}), found {}",
-                    excerpt(v)
-                ),
-            )
-        })
+    v.as_u64().filter(|&n| n < MAX_ID).map(|n| n as u32).ok_or_else(|| {
+        format_err(path, format!("{what}: expected a token id (unsigned integer below {MAX_ID}), found {}", excerpt(v)))
+    })
 }
 
 pub(crate) fn from_dir(dir: &Path) -> Result<Parts, TokenizerError> {
     if !dir.is_dir() {
-        return Err(TokenizerError::DirMissing {
-            path: dir.to_owned(),
-        });
+        return Err(TokenizerError::DirMissing { path: dir.to_owned() });
     }
     let config = Config::read(dir)?;
     let tokenizer_json = dir.join(TOKENIZER_JSON);
@@ -92,21 +68,12 @@ pub(crate) fn from_dir(dir: &Path) -> Result<Parts, TokenizerError> {
     if vocab.is_file() && merges.is_file() {
         return from_vocab_merges(&vocab, &merges, Some(&config));
     }
-    let found = [
-        VOCAB_JSON,
-        MERGES_TXT,
-        TOKENIZER_CONFIG,
-        SPECIAL_TOKENS_MAP,
-        ADDED_TOKENS_JSON,
-    ]
-    .iter()
-    .filter(|n| dir.join(n).is_file())
-    .map(|n| n.to_string())
-    .collect();
-    Err(TokenizerError::NoTokenizerFiles {
-        dir: dir.to_owned(),
-        found,
-    })
+    let found = [VOCAB_JSON, MERGES_TXT, TOKENIZER_CONFIG, SPECIAL_TOKENS_MAP, ADDED_TOKENS_JSON]
+        .iter()
+        .filter(|n| dir.join(n).is_file())
+        .map(|n| n.to_string())
+        .collect();
+    Err(TokenizerError::NoTokenizerFiles { dir: dir.to_owned(), found })
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -151,17 +118,11 @@ fn named(path: &Path, key: &str, v: Option<&Value>) -> Result<Named, TokenizerEr
         Some(Value::String(s)) => Ok(Named::Token(s.clone())),
         Some(Value::Object(o)) => match o.get("content") {
             Some(Value::String(s)) => Ok(Named::Token(s.clone())),
-            _ => Err(format_err(
-                path,
-                format!("{key}: expected a string or an object with a \"content\" string"),
-            )),
+            _ => Err(format_err(path, format!("{key}: expected a string or an object with a \"content\" string"))),
         },
         Some(other) => Err(format_err(
             path,
-            format!(
-                "{key}: expected a string, an object with \"content\", or null; found {}",
-                excerpt(other)
-            ),
+            format!("{key}: expected a string, an object with \"content\", or null; found {}", excerpt(other)),
         )),
     }
 }
@@ -174,10 +135,7 @@ fn token_list(path: &Path, key: &str, v: Option<&Value>) -> Result<Vec<String>, 
         // transformers 5 may write `extra_special_tokens` as a {name: token} map.
         Value::Object(o) => o.values().collect(),
         other => {
-            return Err(format_err(
-                path,
-                format!("{key}: expected a list of tokens, found {}", excerpt(other)),
-            ));
+            return Err(format_err(path, format!("{key}: expected a list of tokens, found {}", excerpt(other))));
         }
     };
     let mut out = Vec::new();
@@ -189,18 +147,11 @@ fn token_list(path: &Path, key: &str, v: Option<&Value>) -> Result<Vec<String>, 
     Ok(out)
 }
 
-fn opt_bool(
-    path: &Path,
-    key: &str,
-    obj: &serde_json::Map<String, Value>,
-) -> Result<Option<bool>, TokenizerError> {
+fn opt_bool(path: &Path, key: &str, obj: &serde_json::Map<String, Value>) -> Result<Option<bool>, TokenizerError> {
     match obj.get(key) {
         None | Some(Value::Null) => Ok(None),
         Some(Value::Bool(b)) => Ok(Some(*b)),
-        Some(other) => Err(format_err(
-            path,
-            format!("{key}: expected true or false, found {}", excerpt(other)),
-        )),
+        Some(other) => Err(format_err(path, format!("{key}: expected true or false, found {}", excerpt(other)))),
     }
 }
 
@@ -213,13 +164,7 @@ fn bool_field(
     match obj.get(key) {
         None | Some(Value::Null) => Ok(false),
         Some(Value::Bool(b)) => Ok(*b),
-        Some(other) => Err(format_err(
-            path,
-            format!(
-                "{what}.{key}: expected true or false, found {}",
-                excerpt(other)
-            ),
-        )),
+        Some(other) => Err(format_err(path, format!("{what}.{key}: expected true or false, found {}", excerpt(other)))),
     }
 }
 
@@ -236,29 +181,14 @@ fn added_token(
         Value::Object(o) => match o.get("content") {
             Some(Value::String(s)) => (s.clone(), Some(o)),
             _ => {
-                return Err(format_err(
-                    path,
-                    format!("{what}: expected a \"content\" string"),
-                ));
+                return Err(format_err(path, format!("{what}: expected a \"content\" string")));
             }
         },
         other => {
-            return Err(format_err(
-                path,
-                format!(
-                    "{what}: expected an added-token object, found {}",
-                    excerpt(other)
-                ),
-            ));
+            return Err(format_err(path, format!("{what}: expected an added-token object, found {}", excerpt(other))));
         }
     };
-    let mut tok = AddedToken {
-        content,
-        id,
-        special: default_special,
-        lstrip: false,
-        rstrip: false,
-    };
+    let mut tok = AddedToken { content, id, special: default_special, lstrip: false, rstrip: false };
     if let Some(o) = obj {
         if o.contains_key("special") {
             tok.special = bool_field(path, what, o, "special")?;
@@ -279,10 +209,7 @@ fn added_token(
 
 impl Config {
     fn read(dir: &Path) -> Result<Config, TokenizerError> {
-        let mut cfg = Config {
-            path: dir.join(TOKENIZER_CONFIG),
-            ..Config::default()
-        };
+        let mut cfg = Config { path: dir.join(TOKENIZER_CONFIG), ..Config::default() };
         // special_tokens_map.json first; tokenizer_config.json overrides it.
         let map_path = dir.join(SPECIAL_TOKENS_MAP);
         if map_path.is_file() {
@@ -298,10 +225,7 @@ impl Config {
         if added_path.is_file() {
             let v = read_json(&added_path)?;
             let Value::Object(o) = &v else {
-                return Err(format_err(
-                    &added_path,
-                    "expected an object mapping token strings to ids",
-                ));
+                return Err(format_err(&added_path, "expected an object mapping token strings to ids"));
             };
             for (content, id) in o {
                 let id = as_id(&added_path, &format!("token {content:?}"), id)?;
@@ -319,10 +243,7 @@ impl Config {
 
     fn apply(&mut self, path: &Path, v: &Value) -> Result<(), TokenizerError> {
         let Value::Object(o) = v else {
-            return Err(format_err(
-                path,
-                format!("expected a JSON object, found {}", excerpt(v)),
-            ));
+            return Err(format_err(path, format!("expected a JSON object, found {}", excerpt(v))));
         };
         for (key, slot) in [
             ("bos_token", &mut self.bos),
@@ -340,8 +261,7 @@ impl Config {
         }
         for key in ["additional_special_tokens", "extra_special_tokens"] {
             for t in token_list(path, key, o.get(key))? {
-                self.sources
-                    .insert(EXTRA_SPECIAL.to_owned(), path.to_owned());
+                self.sources.insert(EXTRA_SPECIAL.to_owned(), path.to_owned());
                 if !self.extra_special.contains(&t) {
                     self.extra_special.push(t);
                 }
@@ -349,38 +269,28 @@ impl Config {
         }
         if let Some(dec) = o.get("added_tokens_decoder") {
             let Value::Object(dec) = dec else {
-                return Err(format_err(
-                    path,
-                    "added_tokens_decoder: expected an object mapping ids to tokens",
-                ));
+                return Err(format_err(path, "added_tokens_decoder: expected an object mapping ids to tokens"));
             };
             for (id, tok) in dec {
                 let what = format!("added_tokens_decoder[{id:?}]");
-                let id: u32 = id.parse().map_err(|_| {
-                    format_err(
-                        path,
-                        format!("{what}: the key must be a token id (unsigned integer)"),
-                    )
-                })?;
+                let id: u32 = id
+                    .parse()
+                    .map_err(|_| format_err(path, format!("{what}: the key must be a token id (unsigned integer)")))?;
                 self.added.push(added_token(path, &what, id, tok, false)?);
             }
         }
         self.add_bos_token = opt_bool(path, "add_bos_token", o)?.or(self.add_bos_token);
         self.add_eos_token = opt_bool(path, "add_eos_token", o)?.or(self.add_eos_token);
         self.add_prefix_space = opt_bool(path, "add_prefix_space", o)?.or(self.add_prefix_space);
-        self.clean_up_tokenization_spaces = opt_bool(path, "clean_up_tokenization_spaces", o)?
-            .or(self.clean_up_tokenization_spaces);
+        self.clean_up_tokenization_spaces =
+            opt_bool(path, "clean_up_tokenization_spaces", o)?.or(self.clean_up_tokenization_spaces);
         Ok(())
     }
 }
 
 /// Resolves the configured special tokens into ids and special added tokens of `parts`.
 /// `gpt2_defaults`: unset BOS/EOS/UNK fall back to `<|endoftext|>` when it is in the vocabulary.
-fn apply_config(
-    parts: &mut Parts,
-    cfg: &Config,
-    gpt2_defaults: bool,
-) -> Result<(), TokenizerError> {
+fn apply_config(parts: &mut Parts, cfg: &Config, gpt2_defaults: bool) -> Result<(), TokenizerError> {
     // Tokens with fixed ids from the config first: they may define the special tokens' ids.
     for t in &cfg.added {
         // A token tokenizer.json already lists keeps its flags from there.
@@ -389,13 +299,7 @@ fn apply_config(
         }
     }
     let lookup = |parts: &Parts, tok: &str| -> Option<u32> {
-        parts
-            .added
-            .iter()
-            .rev()
-            .find(|a| a.content == tok)
-            .map(|a| a.id)
-            .or_else(|| parts.vocab.get(tok).copied())
+        parts.added.iter().rev().find(|a| a.content == tok).map(|a| a.id).or_else(|| parts.vocab.get(tok).copied())
     };
     let special = |parts: &mut Parts, role: &str, tok: &str| -> Result<u32, TokenizerError> {
         let Some(id) = lookup(parts, tok) else {
@@ -405,11 +309,7 @@ fn apply_config(
                 token: tok.to_owned(),
             });
         };
-        match parts
-            .added
-            .iter_mut()
-            .find(|a| a.id == id && a.content == tok)
-        {
+        match parts.added.iter_mut().find(|a| a.id == id && a.content == tok) {
             Some(a) => a.special = true,
             None => parts.added.push(AddedToken {
                 content: tok.to_owned(),
@@ -466,17 +366,10 @@ fn apply_config(
 
 fn read_vocab_json(path: &Path) -> Result<HashMap<String, u32>, TokenizerError> {
     let text = read_text(path)?;
-    let vocab = serde_json::from_str::<HashMap<String, u32>>(&text).map_err(|source| {
-        TokenizerError::Json {
-            path: path.to_owned(),
-            source,
-        }
-    })?;
+    let vocab = serde_json::from_str::<HashMap<String, u32>>(&text)
+        .map_err(|source| TokenizerError::Json { path: path.to_owned(), source })?;
     if let Some((tok, id)) = vocab.iter().find(|&(_, &id)| u64::from(id) >= MAX_ID) {
-        return Err(format_err(
-            path,
-            format!("token {tok:?}: expected an id below {MAX_ID}, found {id}"),
-        ));
+        return Err(format_err(path, format!("token {tok:?}: expected an id below {MAX_ID}, found {id}")));
     }
     Ok(vocab)
 }
@@ -546,11 +439,7 @@ pub(crate) fn from_vocab_merges(
     let vocab = read_vocab_json(vocab_path)?;
     let (merges, line_numbers) = read_merges_txt(merges_path)?;
     check_merges(merges_path, &merges, &vocab, |i| line_numbers[i])?;
-    let mut parts = Parts {
-        vocab,
-        merges,
-        ..Parts::default()
-    };
+    let mut parts = Parts { vocab, merges, ..Parts::default() };
     let empty = Config::default();
     let cfg = cfg.unwrap_or(&empty);
     apply_config(&mut parts, cfg, true)?;
@@ -586,49 +475,32 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
     let Value::Object(root_obj) = &root else {
         return Err(format_err(path, "expected a JSON object at the top level"));
     };
-    let model = root_obj
-        .get("model")
-        .ok_or_else(|| format_err(path, "missing \"model\""))?;
+    let model = root_obj.get("model").ok_or_else(|| format_err(path, "missing \"model\""))?;
     let Value::Object(model_obj) = model else {
         return Err(format_err(path, "model: expected an object"));
     };
     match model_obj.get("type") {
         Some(Value::String(t)) if t == "BPE" => {}
         Some(Value::String(t)) => {
-            return Err(TokenizerError::UnsupportedModel {
-                path: path.to_owned(),
-                found: t.clone(),
-            });
+            return Err(TokenizerError::UnsupportedModel { path: path.to_owned(), found: t.clone() });
         }
         Some(other) => {
-            return Err(TokenizerError::UnsupportedModel {
-                path: path.to_owned(),
-                found: excerpt(other),
-            });
+            return Err(TokenizerError::UnsupportedModel { path: path.to_owned(), found: excerpt(other) });
         }
         // The type tag is optional in the format; a BPE model is recognised by its merges.
         None if model_obj.contains_key("merges") => {}
         None => {
-            return Err(TokenizerError::UnsupportedModel {
-                path: path.to_owned(),
-                found: "(no type)".into(),
-            });
+            return Err(TokenizerError::UnsupportedModel { path: path.to_owned(), found: "(no type)".into() });
         }
     }
 
     // model.vocab
     let Some(Value::Object(vocab_obj)) = model_obj.get("vocab") else {
-        return Err(format_err(
-            path,
-            "model.vocab: expected an object mapping token strings to ids",
-        ));
+        return Err(format_err(path, "model.vocab: expected an object mapping token strings to ids"));
     };
     let mut vocab = HashMap::with_capacity(vocab_obj.len());
     for (tok, id) in vocab_obj {
-        vocab.insert(
-            tok.clone(),
-            as_id(path, &format!("model.vocab[{tok:?}]"), id)?,
-        );
+        vocab.insert(tok.clone(), as_id(path, &format!("model.vocab[{tok:?}]"), id)?);
     }
 
     // model.merges
@@ -641,9 +513,7 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
             Value::String(s) => {
                 let mut it = s.split(' ');
                 match (it.next(), it.next(), it.next()) {
-                    (Some(a), Some(b), None) if !a.is_empty() && !b.is_empty() => {
-                        Some((a.to_owned(), b.to_owned()))
-                    }
+                    (Some(a), Some(b), None) if !a.is_empty() && !b.is_empty() => Some((a.to_owned(), b.to_owned())),
                     _ => None,
                 }
             }
@@ -656,10 +526,7 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
         let Some(pair) = pair else {
             return Err(format_err(
                 path,
-                format!(
-                    "model.merges[{i}]: expected \"left right\" or [\"left\", \"right\"], found {}",
-                    excerpt(m)
-                ),
+                format!("model.merges[{i}]: expected \"left right\" or [\"left\", \"right\"], found {}", excerpt(m)),
             ));
         };
         merges.push(pair);
@@ -672,53 +539,32 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
         Some(v) => v.as_f64() == Some(0.0),
     };
     if !dropout_ok {
-        return Err(unsupported(
-            path,
-            "model.dropout",
-            &model_obj["dropout"],
-            "null",
-        ));
+        return Err(unsupported(path, "model.dropout", &model_obj["dropout"], "null"));
     }
     for key in ["continuing_subword_prefix", "end_of_word_suffix"] {
         match model_obj.get(key) {
             None | Some(Value::Null) => {}
             Some(Value::String(s)) if s.is_empty() => {}
             Some(v) => {
-                return Err(unsupported(
-                    path,
-                    &format!("model.{key}"),
-                    v,
-                    "null or \"\"",
-                ));
+                return Err(unsupported(path, &format!("model.{key}"), v, "null or \"\""));
             }
         }
     }
     if bool_field(path, "model", model_obj, "byte_fallback")? {
-        return Err(unsupported(
-            path,
-            "model.byte_fallback",
-            &Value::Bool(true),
-            "false (byte-level BPE)",
-        ));
+        return Err(unsupported(path, "model.byte_fallback", &Value::Bool(true), "false (byte-level BPE)"));
     }
     let ignore_merges = bool_field(path, "model", model_obj, "ignore_merges")?;
     let unk = match model_obj.get("unk_token") {
         None | Some(Value::Null) => None,
-        Some(Value::String(s)) => vocab.get(s).copied().map(Some).ok_or_else(|| {
-            TokenizerError::SpecialTokenNotInVocab {
+        Some(Value::String(s)) => {
+            vocab.get(s).copied().map(Some).ok_or_else(|| TokenizerError::SpecialTokenNotInVocab {
                 path: path.to_owned(),
                 role: "model.unk_token".into(),
                 token: s.clone(),
-            }
-        })?,
+            })?
+        }
         Some(v) => {
-            return Err(format_err(
-                path,
-                format!(
-                    "model.unk_token: expected a string or null, found {}",
-                    excerpt(v)
-                ),
-            ));
+            return Err(format_err(path, format!("model.unk_token: expected a string or null, found {}", excerpt(v))));
         }
     };
 
@@ -727,9 +573,7 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
         None | Some(Value::Null) => {}
         Some(n)
             if type_of(n) == Some("Sequence")
-                && n.get("normalizers")
-                    .and_then(Value::as_array)
-                    .is_some_and(|a| a.is_empty()) => {}
+                && n.get("normalizers").and_then(Value::as_array).is_some_and(|a| a.is_empty()) => {}
         Some(n) => return Err(unsupported(path, "normalizer", n, "null")),
     }
 
@@ -737,10 +581,7 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
     let add_prefix_space = match root_obj.get("pre_tokenizer") {
         Some(p) => byte_level_pre_tokenizer(path, p)?,
         None => {
-            return Err(format_err(
-                path,
-                "missing \"pre_tokenizer\" (expected ByteLevel)",
-            ));
+            return Err(format_err(path, "missing \"pre_tokenizer\" (expected ByteLevel)"));
         }
     };
 
@@ -759,23 +600,13 @@ fn from_tokenizer_json(path: &Path, cfg: &Config) -> Result<Parts, TokenizerErro
         };
         for (i, t) in list.iter().enumerate() {
             let what = format!("added_tokens[{i}]");
-            let id = t
-                .get("id")
-                .ok_or_else(|| format_err(path, format!("{what}: missing \"id\"")))?;
+            let id = t.get("id").ok_or_else(|| format_err(path, format!("{what}: missing \"id\"")))?;
             let id = as_id(path, &format!("{what}.id"), id)?;
             added.push(added_token(path, &what, id, t, false)?);
         }
     }
 
-    let mut parts = Parts {
-        vocab,
-        merges,
-        added,
-        unk,
-        add_prefix_space,
-        ignore_merges,
-        ..Parts::default()
-    };
+    let mut parts = Parts { vocab, merges, added, unk, add_prefix_space, ignore_merges, ..Parts::default() };
 
     // post_processor → the template around a single sequence.
     if let Some(pp) = root_obj.get("post_processor") {
@@ -799,15 +630,9 @@ fn byte_level_pre_tokenizer(path: &Path, p: &Value) -> Result<bool, TokenizerErr
             if p.get("use_regex").and_then(Value::as_bool) == Some(false) {
                 return Err(unsupported(path, "pre_tokenizer", p, expected));
             }
-            Ok(p.get("add_prefix_space")
-                .and_then(Value::as_bool)
-                .unwrap_or(false))
+            Ok(p.get("add_prefix_space").and_then(Value::as_bool).unwrap_or(false))
         }
-        Some("Sequence") => match p
-            .get("pretokenizers")
-            .and_then(Value::as_array)
-            .map(Vec::as_slice)
-        {
+        Some("Sequence") => match p.get("pretokenizers").and_then(Value::as_array).map(Vec::as_slice) {
             Some([one]) => byte_level_pre_tokenizer(path, one),
             _ => Err(unsupported(path, "pre_tokenizer", p, expected)),
         },
@@ -816,35 +641,21 @@ fn byte_level_pre_tokenizer(path: &Path, p: &Value) -> Result<bool, TokenizerErr
 }
 
 /// The (prefix, suffix) ids a post-processor puts around a single sequence.
-fn post_processor(
-    path: &Path,
-    pp: &Value,
-    parts: &Parts,
-) -> Result<(Vec<u32>, Vec<u32>), TokenizerError> {
+fn post_processor(path: &Path, pp: &Value, parts: &Parts) -> Result<(Vec<u32>, Vec<u32>), TokenizerError> {
     // Token given as ["text", id].
     let pair_token = |key: &str| -> Result<u32, TokenizerError> {
         match pp.get(key) {
-            Some(Value::Array(a)) if a.len() == 2 => {
-                as_id(path, &format!("post_processor.{key}"), &a[1])
-            }
-            _ => Err(format_err(
-                path,
-                format!("post_processor.{key}: expected [\"token\", id]"),
-            )),
+            Some(Value::Array(a)) if a.len() == 2 => as_id(path, &format!("post_processor.{key}"), &a[1]),
+            _ => Err(format_err(path, format!("post_processor.{key}: expected [\"token\", id]"))),
         }
     };
     match type_of(pp) {
         None if pp.is_null() => Ok((Vec::new(), Vec::new())),
         Some("ByteLevel") => Ok((Vec::new(), Vec::new())),
-        Some("RobertaProcessing") | Some("BertProcessing") => {
-            Ok((vec![pair_token("cls")?], vec![pair_token("sep")?]))
-        }
+        Some("RobertaProcessing") | Some("BertProcessing") => Ok((vec![pair_token("cls")?], vec![pair_token("sep")?])),
         Some("Sequence") => {
             let Some(list) = pp.get("processors").and_then(Value::as_array) else {
-                return Err(format_err(
-                    path,
-                    "post_processor.processors: expected a list",
-                ));
+                return Err(format_err(path, "post_processor.processors: expected a list"));
             };
             let (mut prefix, mut suffix) = (Vec::new(), Vec::new());
             for p in list {
@@ -856,10 +667,7 @@ fn post_processor(
         }
         Some("TemplateProcessing") => {
             let Some(single) = pp.get("single").and_then(Value::as_array) else {
-                return Err(format_err(
-                    path,
-                    "post_processor.single: expected a list of template pieces",
-                ));
+                return Err(format_err(path, "post_processor.single: expected a list of template pieces"));
             };
             let specials = pp.get("special_tokens").and_then(Value::as_object);
             let (mut prefix, mut suffix) = (Vec::new(), Vec::new());
@@ -869,11 +677,7 @@ fn post_processor(
                     seen_sequence = true;
                     continue;
                 }
-                let Some(name) = piece
-                    .get("SpecialToken")
-                    .and_then(|s| s.get("id"))
-                    .and_then(Value::as_str)
-                else {
+                let Some(name) = piece.get("SpecialToken").and_then(|s| s.get("id")).and_then(Value::as_str) else {
                     return Err(format_err(
                         path,
                         format!(
@@ -882,19 +686,10 @@ fn post_processor(
                         ),
                     ));
                 };
-                let ids: Vec<u32> = match specials
-                    .and_then(|s| s.get(name))
-                    .and_then(|s| s.get("ids"))
-                {
+                let ids: Vec<u32> = match specials.and_then(|s| s.get(name)).and_then(|s| s.get("ids")) {
                     Some(Value::Array(ids)) => ids
                         .iter()
-                        .map(|v| {
-                            as_id(
-                                path,
-                                &format!("post_processor.special_tokens[{name:?}].ids"),
-                                v,
-                            )
-                        })
+                        .map(|v| as_id(path, &format!("post_processor.special_tokens[{name:?}].ids"), v))
                         .collect::<Result<_, _>>()?,
                     _ => match parts
                         .added
@@ -913,11 +708,7 @@ fn post_processor(
                         }
                     },
                 };
-                if seen_sequence {
-                    suffix.extend(ids)
-                } else {
-                    prefix.extend(ids)
-                }
+                if seen_sequence { suffix.extend(ids) } else { prefix.extend(ids) }
             }
             Ok((prefix, suffix))
         }

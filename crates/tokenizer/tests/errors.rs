@@ -9,8 +9,7 @@ use avblip_tokenizer::{Tokenizer, TokenizerError};
 
 /// A fresh scratch directory under the target dir (`CARGO_TARGET_TMPDIR`).
 fn scratch(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("avblip-tokenizer-{}-{name}", std::process::id()));
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("avblip-tokenizer-{}-{name}", std::process::id()));
     let _ = fs::remove_dir_all(&dir);
     fs::create_dir_all(&dir).unwrap();
     dir
@@ -49,10 +48,7 @@ fn directory_missing() {
     let dir = scratch("missing").join("no-such-dir");
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
     assert!(matches!(e, TokenizerError::DirMissing { .. }));
-    assert!(
-        msg.contains("no-such-dir") && msg.contains("does not exist"),
-        "{msg}"
-    );
+    assert!(msg.contains("no-such-dir") && msg.contains("does not exist"), "{msg}");
 }
 
 #[test]
@@ -60,10 +56,7 @@ fn no_tokenizer_files() {
     let dir = scratch("empty");
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
     assert!(matches!(e, TokenizerError::NoTokenizerFiles { .. }));
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("vocab.json") && msg.contains("merges.txt"),
-        "{msg}"
-    );
+    assert!(msg.contains("tokenizer.json") && msg.contains("vocab.json") && msg.contains("merges.txt"), "{msg}");
     assert!(msg.contains(dir.to_str().unwrap()), "{msg}");
     write(&dir, "vocab.json", VOCAB);
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
@@ -73,15 +66,9 @@ fn no_tokenizer_files() {
 #[test]
 fn unreadable_file() {
     let dir = scratch("unreadable");
-    let (e, msg) = err_of(Tokenizer::from_vocab_merges(
-        &dir.join("vocab.json"),
-        &dir.join("merges.txt"),
-    ));
+    let (e, msg) = err_of(Tokenizer::from_vocab_merges(&dir.join("vocab.json"), &dir.join("merges.txt")));
     assert!(matches!(e, TokenizerError::Io { .. }));
-    assert!(
-        msg.contains("cannot read") && msg.contains("vocab.json"),
-        "{msg}"
-    );
+    assert!(msg.contains("cannot read") && msg.contains("vocab.json"), "{msg}");
 }
 
 #[test]
@@ -91,10 +78,7 @@ fn invalid_json() {
     write(&dir, "merges.txt", MERGES);
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
     assert!(matches!(e, TokenizerError::Json { .. }));
-    assert!(
-        msg.contains("vocab.json") && msg.contains("invalid JSON") && msg.contains("line 1"),
-        "{msg}"
-    );
+    assert!(msg.contains("vocab.json") && msg.contains("invalid JSON") && msg.contains("line 1"), "{msg}");
 
     write(&dir, "vocab.json", r#"{"a": "zero"}"#);
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
@@ -103,18 +87,12 @@ fn invalid_json() {
     write(&dir, "vocab.json", VOCAB);
     write(&dir, "tokenizer_config.json", "not json");
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        msg.contains("tokenizer_config.json") && msg.contains("invalid JSON"),
-        "{msg}"
-    );
+    assert!(msg.contains("tokenizer_config.json") && msg.contains("invalid JSON"), "{msg}");
 
     let dir = scratch("badjson2");
     write(&dir, "tokenizer.json", "[1, 2");
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("invalid JSON"),
-        "{msg}"
-    );
+    assert!(msg.contains("tokenizer.json") && msg.contains("invalid JSON"), "{msg}");
 }
 
 #[test]
@@ -123,14 +101,9 @@ fn bad_merge_line() {
     write(&dir, "vocab.json", VOCAB);
     write(&dir, "merges.txt", "#version: 0.2\na b\nab\n");
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
+    assert!(matches!(e, TokenizerError::BadMergeLine { line: 3, .. }), "{e:?}");
     assert!(
-        matches!(e, TokenizerError::BadMergeLine { line: 3, .. }),
-        "{e:?}"
-    );
-    assert!(
-        msg.contains("merges.txt:3")
-            && msg.contains("two space-separated tokens")
-            && msg.contains("\"ab\""),
+        msg.contains("merges.txt:3") && msg.contains("two space-separated tokens") && msg.contains("\"ab\""),
         "{msg}"
     );
     write(&dir, "merges.txt", "#version: 0.2\na b c\n");
@@ -144,16 +117,8 @@ fn merge_not_in_vocab() {
     write(&dir, "vocab.json", r#"{"a": 0, "b": 1, "c": 2, "ab": 3}"#);
     write(&dir, "merges.txt", "#version: 0.2\na b\nb c\n");
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        matches!(e, TokenizerError::MergeNotInVocab { index: 3, .. }),
-        "{e:?}"
-    );
-    assert!(
-        msg.contains("merges.txt")
-            && msg.contains("\"bc\"")
-            && msg.contains("not in the vocabulary"),
-        "{msg}"
-    );
+    assert!(matches!(e, TokenizerError::MergeNotInVocab { index: 3, .. }), "{e:?}");
+    assert!(msg.contains("merges.txt") && msg.contains("\"bc\"") && msg.contains("not in the vocabulary"), "{msg}");
     write(&dir, "merges.txt", "x b\n");
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
     assert!(msg.contains("\"x\""), "{msg}");
@@ -164,22 +129,10 @@ fn special_token_not_in_vocab() {
     let dir = scratch("special");
     write(&dir, "vocab.json", VOCAB);
     write(&dir, "merges.txt", MERGES);
-    write(
-        &dir,
-        "tokenizer_config.json",
-        r#"{"bos_token": {"content": "<s>"}, "add_bos_token": true}"#,
-    );
+    write(&dir, "tokenizer_config.json", r#"{"bos_token": {"content": "<s>"}, "add_bos_token": true}"#);
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        matches!(e, TokenizerError::SpecialTokenNotInVocab { .. }),
-        "{e:?}"
-    );
-    assert!(
-        msg.contains("tokenizer_config.json")
-            && msg.contains("bos_token")
-            && msg.contains("\"<s>\""),
-        "{msg}"
-    );
+    assert!(matches!(e, TokenizerError::SpecialTokenNotInVocab { .. }), "{e:?}");
+    assert!(msg.contains("tokenizer_config.json") && msg.contains("bos_token") && msg.contains("\"<s>\""), "{msg}");
     // With a known token the same config works and adds BOS.
     write(
         &dir,
@@ -208,20 +161,10 @@ fn toy_tokenizer_json(model_type: &str, post_processor: &str) -> String {
 #[test]
 fn unsupported_model_type() {
     let dir = scratch("wordpiece");
-    write(
-        &dir,
-        "tokenizer.json",
-        &toy_tokenizer_json("WordPiece", "null"),
-    );
+    write(&dir, "tokenizer.json", &toy_tokenizer_json("WordPiece", "null"));
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        matches!(e, TokenizerError::UnsupportedModel { .. }),
-        "{e:?}"
-    );
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("WordPiece") && msg.contains("BPE"),
-        "{msg}"
-    );
+    assert!(matches!(e, TokenizerError::UnsupportedModel { .. }), "{e:?}");
+    assert!(msg.contains("tokenizer.json") && msg.contains("WordPiece") && msg.contains("BPE"), "{msg}");
 }
 
 #[test]
@@ -232,20 +175,11 @@ fn unsupported_components() {
     write(&dir, "tokenizer.json", &t);
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
     assert!(matches!(e, TokenizerError::Unsupported { .. }), "{e:?}");
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("normalizer") && msg.contains("NFC"),
-        "{msg}"
-    );
-    let t = base.replace(
-        r#""type": "ByteLevel", "add_prefix_space""#,
-        r#""type": "Whitespace", "add_prefix_space""#,
-    );
+    assert!(msg.contains("tokenizer.json") && msg.contains("normalizer") && msg.contains("NFC"), "{msg}");
+    let t = base.replace(r#""type": "ByteLevel", "add_prefix_space""#, r#""type": "Whitespace", "add_prefix_space""#);
     write(&dir, "tokenizer.json", &t);
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        msg.contains("pre_tokenizer") && msg.contains("Whitespace") && msg.contains("ByteLevel"),
-        "{msg}"
-    );
+    assert!(msg.contains("pre_tokenizer") && msg.contains("Whitespace") && msg.contains("ByteLevel"), "{msg}");
 }
 
 #[test]
@@ -266,21 +200,12 @@ fn tokenizer_json_merge_and_template() {
     let t = toy_tokenizer_json("BPE", "null").replace(r#"[["a", "b"]]"#, r#"["a b", "b a"]"#);
     write(&dir, "tokenizer.json", &t);
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        matches!(e, TokenizerError::MergeNotInVocab { index: 2, .. }),
-        "{e:?}"
-    );
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("\"ba\""),
-        "{msg}"
-    );
+    assert!(matches!(e, TokenizerError::MergeNotInVocab { index: 2, .. }), "{e:?}");
+    assert!(msg.contains("tokenizer.json") && msg.contains("\"ba\""), "{msg}");
     let t = toy_tokenizer_json("BPE", "null").replace(r#"[["a", "b"]]"#, r#"["ab"]"#);
     write(&dir, "tokenizer.json", &t);
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("model.merges[0]"),
-        "{msg}"
-    );
+    assert!(msg.contains("tokenizer.json") && msg.contains("model.merges[0]"), "{msg}");
 }
 
 #[test]
@@ -301,12 +226,7 @@ fn special_token_error_names_the_file_that_named_it() {
     write(&dir, "special_tokens_map.json", r#"{"pad_token": "<pad>"}"#);
     write(&dir, "tokenizer_config.json", r#"{"add_bos_token": false}"#);
     let (_, msg) = err_of(Tokenizer::from_dir(&dir));
-    assert!(
-        msg.contains("special_tokens_map.json")
-            && msg.contains("pad_token")
-            && msg.contains("\"<pad>\""),
-        "{msg}"
-    );
+    assert!(msg.contains("special_tokens_map.json") && msg.contains("pad_token") && msg.contains("\"<pad>\""), "{msg}");
 }
 
 #[test]
@@ -333,15 +253,9 @@ fn added_tokens_and_strip_flags_from_tokenizer_json() {
     assert_eq!(tok.id_to_token(5), None);
     assert_eq!(tok.encode("ab <m> a"), [2, 7, 0]);
     assert_eq!(tok.decode(&[2, 7, 0, 3], true), "ab<m>a");
-    let t = t.replace(
-        r#""rstrip": true}"#,
-        r#""rstrip": true, "single_word": true}"#,
-    );
+    let t = t.replace(r#""rstrip": true}"#, r#""rstrip": true, "single_word": true}"#);
     write(&dir, "tokenizer.json", &t);
     let (e, msg) = err_of(Tokenizer::from_dir(&dir));
     assert!(matches!(e, TokenizerError::Unsupported { .. }), "{e:?}");
-    assert!(
-        msg.contains("tokenizer.json") && msg.contains("single_word") && msg.contains("<m>"),
-        "{msg}"
-    );
+    assert!(msg.contains("tokenizer.json") && msg.contains("single_word") && msg.contains("<m>"), "{msg}");
 }

@@ -17,13 +17,7 @@ struct Case {
 fn cases(section: &str) -> Vec<Case> {
     let text = std::fs::read_to_string(common::fixtures().join("cases.json")).unwrap();
     let doc: Value = serde_json::from_str(&text).unwrap();
-    let ids = |v: &Value| -> Vec<u32> {
-        v.as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_u64().unwrap() as u32)
-            .collect()
-    };
+    let ids = |v: &Value| -> Vec<u32> { v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect() };
     doc[section]
         .as_array()
         .unwrap()
@@ -46,11 +40,7 @@ fn check(tok: &Tokenizer, cases: &[Case], label: &str) {
         let plain = tok.encode_plain(&c.text);
         let dec = tok.decode(&c.ids, true);
         let dec_sp = tok.decode(&c.ids, false);
-        if ids != c.ids
-            || plain != c.ids_plain
-            || dec != c.decoded
-            || dec_sp != c.decoded_with_special
-        {
+        if ids != c.ids || plain != c.ids_plain || dec != c.decoded || dec_sp != c.decoded_with_special {
             failures.push(format!(
                 "{:?}\n  ids  want {:?}\n       got  {:?}\n  plain want {:?}\n        got  {:?}\n  decoded want {:?} got {:?}\n  with special want {:?} got {:?}",
                 c.text, c.ids, ids, c.ids_plain, plain, c.decoded, dec, c.decoded_with_special, dec_sp
@@ -102,8 +92,7 @@ fn opt_slow_matches_transformers() {
 #[test]
 fn gpt2_matches_transformers() {
     let dir = common::fixtures().join("gpt2");
-    let tok =
-        Tokenizer::from_vocab_merges(&dir.join("vocab.json"), &dir.join("merges.txt")).unwrap();
+    let tok = Tokenizer::from_vocab_merges(&dir.join("vocab.json"), &dir.join("merges.txt")).unwrap();
     check(&tok, &cases("gpt2_cases"), "gpt2 (from_vocab_merges)");
     let tok = Tokenizer::from_dir(&dir).unwrap();
     check(&tok, &cases("gpt2_cases"), "gpt2 (from_dir)");
@@ -116,11 +105,7 @@ fn arch_spec_example() {
     let ids = tok.encode("pick fish, place fish on towel\n");
     assert_eq!(ids.first(), Some(&2));
     assert_eq!(ids.last(), Some(&50118));
-    assert_eq!(
-        &ids[1..],
-        tok.encode_plain("pick fish, place fish on towel\n")
-            .as_slice()
-    );
+    assert_eq!(&ids[1..], tok.encode_plain("pick fish, place fish on towel\n").as_slice());
 }
 
 #[test]
@@ -164,16 +149,11 @@ fn long_input_is_not_quadratic() {
 }
 
 fn doc() -> Value {
-    serde_json::from_str(&std::fs::read_to_string(common::fixtures().join("cases.json")).unwrap())
-        .unwrap()
+    serde_json::from_str(&std::fs::read_to_string(common::fixtures().join("cases.json")).unwrap()).unwrap()
 }
 
 fn id_list(v: &Value) -> Vec<u32> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_u64().unwrap() as u32)
-        .collect()
+    v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect()
 }
 
 /// A scratch directory (under `CARGO_TARGET_TMPDIR`) for copies of fixture files.
@@ -208,22 +188,14 @@ fn add_prefix_space_matches_transformers() {
     let mut tj: Value = serde_json::from_str(&tj).unwrap();
     tj["pre_tokenizer"]["add_prefix_space"] = Value::Bool(true);
     std::fs::write(fast.join("tokenizer.json"), tj.to_string()).unwrap();
-    std::fs::copy(
-        src.join("opt-fast/tokenizer_config.json"),
-        fast.join("tokenizer_config.json"),
-    )
-    .unwrap();
+    std::fs::copy(src.join("opt-fast/tokenizer_config.json"), fast.join("tokenizer_config.json")).unwrap();
 
     for dir in [&slow, &fast] {
         let tok = Tokenizer::from_dir(dir).unwrap();
         for c in cases {
             let text = c["text"].as_str().unwrap();
             assert_eq!(tok.encode(text), id_list(&c["ids"]), "{dir:?}: {text:?}");
-            assert_eq!(
-                tok.encode_plain(text),
-                id_list(&c["ids_plain"]),
-                "{dir:?}: {text:?}"
-            );
+            assert_eq!(tok.encode_plain(text), id_list(&c["ids_plain"]), "{dir:?}: {text:?}");
         }
     }
     let _ = std::fs::remove_dir_all(&slow);
@@ -239,16 +211,8 @@ fn decode_of_arbitrary_ids_matches_transformers() {
         let tok = opt(dir);
         for c in cases {
             let ids = id_list(&c["ids"]);
-            assert_eq!(
-                tok.decode(&ids, true),
-                c["decoded"].as_str().unwrap(),
-                "{dir}: {ids:?}"
-            );
-            assert_eq!(
-                tok.decode(&ids, false),
-                c["decoded_with_special"].as_str().unwrap(),
-                "{dir}: {ids:?}"
-            );
+            assert_eq!(tok.decode(&ids, true), c["decoded"].as_str().unwrap(), "{dir}: {ids:?}");
+            assert_eq!(tok.decode(&ids, false), c["decoded_with_special"].as_str().unwrap(), "{dir}: {ids:?}");
         }
     }
 }
@@ -266,11 +230,7 @@ fn added_tokens_past_the_vocabulary_match_transformers() {
     let mut tj: Value = serde_json::from_str(&tj).unwrap();
     tj["added_tokens"] = section["added_tokens"].clone();
     std::fs::write(fast.join("tokenizer.json"), tj.to_string()).unwrap();
-    std::fs::copy(
-        src.join("opt-fast/tokenizer_config.json"),
-        fast.join("tokenizer_config.json"),
-    )
-    .unwrap();
+    std::fs::copy(src.join("opt-fast/tokenizer_config.json"), fast.join("tokenizer_config.json")).unwrap();
 
     let slow = scratch("added-slow");
     for f in ["vocab.json", "merges.txt", "special_tokens_map.json"] {
@@ -283,32 +243,16 @@ fn added_tokens_past_the_vocabulary_match_transformers() {
 
     for dir in [&fast, &slow] {
         let tok = Tokenizer::from_dir(dir).unwrap();
-        assert_eq!(
-            tok.vocab_size() as u64,
-            section["vocab_size"].as_u64().unwrap(),
-            "{dir:?}"
-        );
+        assert_eq!(tok.vocab_size() as u64, section["vocab_size"].as_u64().unwrap(), "{dir:?}");
         assert_eq!(tok.token_to_id("<image>"), Some(50265));
         assert_eq!(tok.id_to_token(50266), Some("日本"));
         for c in section["cases"].as_array().unwrap() {
             let text = c["text"].as_str().unwrap();
             let ids = id_list(&c["ids"]);
             assert_eq!(tok.encode(text), ids, "{dir:?}: {text:?}");
-            assert_eq!(
-                tok.encode_plain(text),
-                id_list(&c["ids_plain"]),
-                "{dir:?}: {text:?}"
-            );
-            assert_eq!(
-                tok.decode(&ids, true),
-                c["decoded"].as_str().unwrap(),
-                "{dir:?}: {text:?}"
-            );
-            assert_eq!(
-                tok.decode(&ids, false),
-                c["decoded_with_special"].as_str().unwrap(),
-                "{dir:?}: {text:?}"
-            );
+            assert_eq!(tok.encode_plain(text), id_list(&c["ids_plain"]), "{dir:?}: {text:?}");
+            assert_eq!(tok.decode(&ids, true), c["decoded"].as_str().unwrap(), "{dir:?}: {text:?}");
+            assert_eq!(tok.decode(&ids, false), c["decoded_with_special"].as_str().unwrap(), "{dir:?}: {text:?}");
         }
     }
     let _ = std::fs::remove_dir_all(&fast);

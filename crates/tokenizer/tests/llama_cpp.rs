@@ -27,15 +27,8 @@ fn read_cases() -> Vec<(String, Vec<u32>)> {
             }
         }
     }
-    let ids: Vec<Vec<u32>> = out
-        .lines()
-        .map(|l| l.split_whitespace().map(|t| t.parse().unwrap()).collect())
-        .collect();
-    assert_eq!(
-        texts.len(),
-        ids.len(),
-        "inp and out disagree on the number of cases"
-    );
+    let ids: Vec<Vec<u32>> = out.lines().map(|l| l.split_whitespace().map(|t| t.parse().unwrap()).collect()).collect();
+    assert_eq!(texts.len(), ids.len(), "inp and out disagree on the number of cases");
     texts.into_iter().zip(ids).collect()
 }
 
@@ -58,12 +51,7 @@ fn all_46_vectors_encode_exactly() {
         // Plain GPT-2 adds no BOS.
         assert_eq!(&tok.encode(text), &got);
     }
-    assert!(
-        failures.is_empty(),
-        "{} of 46 differ:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
+    assert!(failures.is_empty(), "{} of 46 differ:\n{}", failures.len(), failures.join("\n"));
 }
 
 #[test]

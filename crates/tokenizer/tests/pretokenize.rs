@@ -4,43 +4,23 @@ use avblip_tokenizer::{bytes_to_unicode, pre_tokenize};
 
 fn mapped(pieces: &[&str]) -> Vec<String> {
     let t = bytes_to_unicode();
-    pieces
-        .iter()
-        .map(|p| p.bytes().map(|b| t[b as usize]).collect())
-        .collect()
+    pieces.iter().map(|p| p.bytes().map(|b| t[b as usize]).collect()).collect()
 }
 
 #[test]
 fn arch_spec_vectors() {
     let p = pre_tokenize("pick fish, place fish on towel\n");
-    assert_eq!(
-        p,
-        [
-            "pick", " fish", ",", " place", " fish", " on", " towel", "\n"
-        ]
-    );
-    assert_eq!(
-        mapped(&p),
-        [
-            "pick", "Ġfish", ",", "Ġplace", "Ġfish", "Ġon", "Ġtowel", "Ċ"
-        ]
-    );
+    assert_eq!(p, ["pick", " fish", ",", " place", " fish", " on", " towel", "\n"]);
+    assert_eq!(mapped(&p), ["pick", "Ġfish", ",", "Ġplace", "Ġfish", "Ġon", "Ġtowel", "Ċ"]);
     assert_eq!(
         pre_tokenize("I'll place the cup  on 2 plates."),
-        [
-            "I", "'ll", " place", " the", " cup", " ", " on", " 2", " plates", "."
-        ]
+        ["I", "'ll", " place", " the", " cup", " ", " on", " 2", " plates", "."]
     );
     assert_eq!(mapped(&pre_tokenize("cup  on"))[1], "Ġ");
-    assert_eq!(
-        pre_tokenize("  leading spaces"),
-        [" ", " leading", " spaces"]
-    );
+    assert_eq!(pre_tokenize("  leading spaces"), [" ", " leading", " spaces"]);
     assert_eq!(
         pre_tokenize("Okay, I'll pick up the knife."),
-        [
-            "Okay", ",", " I", "'ll", " pick", " up", " the", " knife", "."
-        ]
+        ["Okay", ",", " I", "'ll", " pick", " up", " the", " knife", "."]
     );
 }
 
@@ -60,10 +40,7 @@ fn whitespace_lookahead() {
     // U+00A0 and U+3000 are \s; only U+0020 is the optional space before a word.
     assert_eq!(pre_tokenize("a\u{a0}b"), ["a", "\u{a0}", "b"]);
     assert_eq!(pre_tokenize("a \u{a0}b"), ["a", " ", "\u{a0}", "b"]);
-    assert_eq!(
-        pre_tokenize("a\u{3000}\u{3000}b"),
-        ["a", "\u{3000}", "\u{3000}", "b"]
-    );
+    assert_eq!(pre_tokenize("a\u{3000}\u{3000}b"), ["a", "\u{3000}", "\u{3000}", "b"]);
     // U+200B (zero width space) is not White_Space.
     assert_eq!(pre_tokenize("a\u{200b}b"), ["a", "\u{200b}", "b"]);
 }
@@ -101,15 +78,11 @@ fn pieces_cover_the_text() {
 fn classes_match_tokenizers_for_every_code_point() {
     let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../tests/fixtures/tokenizer/unicode-classes.json");
-    let doc: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let in_ranges = |key: &str| -> Vec<bool> {
         let mut flags = vec![false; 0x110000];
         for r in doc[key].as_array().unwrap() {
-            let (a, b) = (
-                r[0].as_u64().unwrap() as usize,
-                r[1].as_u64().unwrap() as usize,
-            );
+            let (a, b) = (r[0].as_u64().unwrap() as usize, r[1].as_u64().unwrap() as usize);
             flags[a..=b].iter_mut().for_each(|f| *f = true);
         }
         flags
@@ -134,10 +107,5 @@ fn classes_match_tokenizers_for_every_code_point() {
             bad.push(format!("U+{:04X}", c as u32));
         }
     }
-    assert!(
-        bad.is_empty(),
-        "{} code points differ: {:?}",
-        bad.len(),
-        &bad[..bad.len().min(40)]
-    );
+    assert!(bad.is_empty(), "{} code points differ: {:?}", bad.len(), &bad[..bad.len().min(40)]);
 }

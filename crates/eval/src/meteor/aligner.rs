@@ -86,8 +86,7 @@ struct Partial {
 
 impl Partial {
     fn is_used(&self, m: &Match) -> bool {
-        (0..m.length).any(|i| self.used2[m.start + i])
-            || (0..m.match_length).any(|i| self.used1[m.match_start + i])
+        (0..m.length).any(|i| self.used2[m.start + i]) || (0..m.match_length).any(|i| self.used1[m.match_start + i])
     }
 
     fn set_used(&mut self, m: &Match) {
@@ -159,9 +158,7 @@ pub struct Stemmer(rust_stemmers::Stemmer);
 
 impl Default for Stemmer {
     fn default() -> Self {
-        Stemmer(rust_stemmers::Stemmer::create(
-            rust_stemmers::Algorithm::English,
-        ))
+        Stemmer(rust_stemmers::Stemmer::create(rust_stemmers::Algorithm::English))
     }
 }
 
@@ -179,12 +176,7 @@ impl std::fmt::Debug for Stemmer {
 }
 
 /// Align tokenized line 1 (hypothesis) with line 2 (reference) using all four modules.
-pub fn align(
-    words1: Vec<String>,
-    words2: Vec<String>,
-    res: &MeteorResources,
-    stemmer: &Stemmer,
-) -> Alignment {
+pub fn align(words1: Vec<String>, words2: Vec<String>, res: &MeteorResources, stemmer: &Stemmer) -> Alignment {
     let n1 = words1.len();
     let n2 = words2.len();
     let mut s = Stage {
@@ -195,24 +187,14 @@ pub fn align(
         line2_coverage: vec![0; n2],
     };
     // Identical sentences: only the exact module runs.
-    let mods_used = if n1 == n2 && s.words1 == s.words2 {
-        1
-    } else {
-        MODULES
-    };
+    let mods_used = if n1 == n2 && s.words1 == s.words2 { 1 } else { MODULES };
     for module in 0..mods_used {
         match module {
             0 => {
                 for j in 0..n2 {
                     for i in 0..n1 {
                         if s.words1[i] == s.words2[j] {
-                            s.add(Match {
-                                module,
-                                start: j,
-                                length: 1,
-                                match_start: i,
-                                match_length: 1,
-                            });
+                            s.add(Match { module, start: j, length: 1, match_start: i, match_length: 1 });
                         }
                     }
                 }
@@ -223,13 +205,7 @@ pub fn align(
                 for j in 0..n2 {
                     for i in 0..n1 {
                         if k1[i] == k2[j] && s.words1[i] != s.words2[j] {
-                            s.add(Match {
-                                module,
-                                start: j,
-                                length: 1,
-                                match_start: i,
-                                match_length: 1,
-                            });
+                            s.add(Match { module, start: j, length: 1, match_start: i, match_length: 1 });
                         }
                     }
                 }
@@ -248,13 +224,7 @@ pub fn align(
                     for i in 0..n1 {
                         let syn = s1[i].iter().any(|x| s2[j].binary_search(x).is_ok());
                         if syn && s.words1[i] != s.words2[j] {
-                            s.add(Match {
-                                module,
-                                start: j,
-                                length: 1,
-                                match_start: i,
-                                match_length: 1,
-                            });
+                            s.add(Match { module, start: j, length: 1, match_start: i, match_length: 1 });
                         }
                     }
                 }
@@ -264,10 +234,7 @@ pub fn align(
                 let l1: Vec<i64> = words1.iter().map(|w| pt.translate(w)).collect();
                 let l2: Vec<i64> = words2.iter().map(|w| pt.translate(w)).collect();
                 let occurs = |line: &[i64], at: usize, words: &[u32]| {
-                    words
-                        .iter()
-                        .enumerate()
-                        .all(|(k, &w)| at + k < line.len() && line[at + k] == w as i64)
+                    words.iter().enumerate().all(|(k, &w)| at + k < line.len() && line[at + k] == w as i64)
                 };
                 // Paraphrases in line 1 of line 2
                 for j in 0..n2 {
@@ -332,14 +299,8 @@ pub fn align(
     }
     let best = resolve(&s, initial);
 
-    let fw1: Vec<bool> = words1
-        .iter()
-        .map(|w| res.function_words.contains(&w.to_lowercase()))
-        .collect();
-    let fw2: Vec<bool> = words2
-        .iter()
-        .map(|w| res.function_words.contains(&w.to_lowercase()))
-        .collect();
+    let fw1: Vec<bool> = words1.iter().map(|w| res.function_words.contains(&w.to_lowercase())).collect();
+    let fw2: Vec<bool> = words2.iter().map(|w| res.function_words.contains(&w.to_lowercase())).collect();
     let mut a = Alignment {
         line1_function_words: fw1.iter().filter(|&&b| b).count(),
         line2_function_words: fw2.iter().filter(|&&b| b).count(),

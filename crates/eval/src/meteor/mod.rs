@@ -103,12 +103,8 @@ impl MeteorStats {
 
     /// The jar's `MeteorStats.toString()` line (what `SCORE` prints), e.g. `"2.0 3.0 0.0 1.0 ..."`.
     pub fn to_jar_string(&self) -> String {
-        let mut v = vec![
-            self.test_length,
-            self.reference_length,
-            self.test_function_words,
-            self.reference_function_words,
-        ];
+        let mut v =
+            vec![self.test_length, self.reference_length, self.test_function_words, self.reference_function_words];
         for i in 0..4 {
             v.extend([
                 self.test_content[i],
@@ -117,23 +113,13 @@ impl MeteorStats {
                 self.reference_function[i],
             ]);
         }
-        v.extend([
-            self.chunks,
-            self.test_word_matches,
-            self.reference_word_matches,
-        ]);
-        v.iter()
-            .map(|x| format!("{x:?}"))
-            .collect::<Vec<_>>()
-            .join(" ")
+        v.extend([self.chunks, self.test_word_matches, self.reference_word_matches]);
+        v.iter().map(|x| format!("{x:?}")).collect::<Vec<_>>().join(" ")
     }
 
     /// Parse a `SCORE` line as `new MeteorStats(String)` does (totals recomputed), and score it.
     pub fn parse_jar_string(line: &str) -> Option<Self> {
-        let v: Vec<f64> = line
-            .split_whitespace()
-            .map(|t| t.parse().ok())
-            .collect::<Option<_>>()?;
+        let v: Vec<f64> = line.split_whitespace().map(|t| t.parse().ok()).collect::<Option<_>>()?;
         if v.len() != 4 + 16 + 3 {
             return None;
         }
@@ -194,10 +180,9 @@ impl MeteorStats {
 /// `MeteorScorer.computeMetrics`, same operation order.
 pub fn compute_metrics(s: &mut MeteorStats) {
     let [alpha, beta, gamma, delta] = PARAMS;
-    let twl =
-        (delta * (s.test_length - s.test_function_words)) + ((1.0 - delta) * s.test_function_words);
-    let rwl = (delta * (s.reference_length - s.reference_function_words))
-        + ((1.0 - delta) * s.reference_function_words);
+    let twl = (delta * (s.test_length - s.test_function_words)) + ((1.0 - delta) * s.test_function_words);
+    let rwl =
+        (delta * (s.reference_length - s.reference_function_words)) + ((1.0 - delta) * s.reference_function_words);
     let (mut tw, mut rw) = (0.0, 0.0);
     for i in 0..4 {
         tw += s.test_content[i] * WEIGHTS[i] * delta;
@@ -248,10 +233,7 @@ pub struct Meteor {
 impl Meteor {
     /// Wrap loaded resources.
     pub fn new(res: MeteorResources) -> Self {
-        Meteor {
-            res,
-            stemmer: Stemmer::default(),
-        }
+        Meteor { res, stemmer: Stemmer::default() }
     }
 
     /// The resources in use.
@@ -277,19 +259,13 @@ impl Meteor {
                 best = Some(cur);
             }
         }
-        best.unwrap_or_else(|| MeteorStats {
-            score: -1.0,
-            ..Default::default()
-        })
+        best.unwrap_or_else(|| MeteorStats { score: -1.0, ..Default::default() })
     }
 
     /// Segment scores and the aggregate score for `(hypothesis, references)` pairs, going through
     /// the same `SCORE ||| r1 ||| ... ||| h` line the Python wrapper writes (hypothesis with
     /// `|||` removed and double spaces collapsed once; fields split on `|||` and trimmed).
-    pub fn score_corpus<H: AsRef<str>, R: AsRef<str>>(
-        &self,
-        pairs: &[(H, Vec<R>)],
-    ) -> MeteorResult {
+    pub fn score_corpus<H: AsRef<str>, R: AsRef<str>>(&self, pairs: &[(H, Vec<R>)]) -> MeteorResult {
         let mut agg = MeteorStats::default();
         let mut segments = Vec::with_capacity(pairs.len());
         let mut stats = Vec::with_capacity(pairs.len());
@@ -298,18 +274,13 @@ impl Meteor {
             let refs: Vec<&str> = refs.iter().map(String::as_str).collect();
             let st = self.segment_stats(&hyp, &refs);
             // The stats travel as text (`toString` / `new MeteorStats(String)`): lossless here.
-            let parsed =
-                MeteorStats::parse_jar_string(&st.to_jar_string()).unwrap_or_else(|| st.clone());
+            let parsed = MeteorStats::parse_jar_string(&st.to_jar_string()).unwrap_or_else(|| st.clone());
             segments.push(parsed.score);
             agg.add(&parsed);
             stats.push(parsed);
         }
         compute_metrics(&mut agg);
-        MeteorResult {
-            score: agg.score,
-            segments,
-            stats,
-        }
+        MeteorResult { score: agg.score, segments, stats }
     }
 }
 
@@ -327,10 +298,7 @@ fn wrapper_fields<R: AsRef<str>>(hyp: &str, refs: &[R]) -> (String, Vec<String>)
         return (String::new(), Vec::new());
     }
     let hyp = java_trim(parts[parts.len() - 1]).to_string();
-    let refs = parts[1..parts.len() - 1]
-        .iter()
-        .map(|p| java_trim(p).to_string())
-        .collect();
+    let refs = parts[1..parts.len() - 1].iter().map(|p| java_trim(p).to_string()).collect();
     (hyp, refs)
 }
 

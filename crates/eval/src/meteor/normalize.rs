@@ -43,9 +43,7 @@ fn patterns() -> &'static Patterns {
         let re = |s: &str| Regex::new(s).expect("valid normalizer regex");
         Patterns {
             // ([^{alnum}\s\.\'\`\,\-\‘\’])
-            sep_other: re(&format!(
-                "([^{an} \\t\\n\\x0B\\x0C\\r\\.'`,\\-\u{2018}\u{2019}])"
-            )),
+            sep_other: re(&format!("([^{an} \\t\\n\\x0B\\x0C\\r\\.'`,\\-\u{2018}\u{2019}])")),
             multi_dot: re(r"\.([\.]+)"),
             multi_dot2: re(r"DOTMULTI\.([^\.])"),
             comma: re("([^0-9])[,]([^0-9])"),
@@ -123,8 +121,7 @@ pub(crate) fn java_lines(text: &str) -> impl Iterator<Item = &str> {
 
 /// Tokens as Java's `new StringTokenizer(s)` yields them (delimiters `" \t\n\r\f"`).
 pub(crate) fn java_tokens(s: &str) -> impl Iterator<Item = &str> {
-    s.split([' ', '\t', '\n', '\r', '\u{c}'])
-        .filter(|t| !t.is_empty())
+    s.split([' ', '\t', '\n', '\r', '\u{c}']).filter(|t| !t.is_empty())
 }
 
 /// Java's `String.trim()`: strips code units `<= U+0020` at both ends.
@@ -203,10 +200,7 @@ mod tests {
     #[test]
     fn keeps_punctuation_as_tokens() {
         let nbp = NonBreakingPrefixes::default();
-        assert_eq!(
-            normalize_line("pick fish, place fish on towel", &nbp),
-            "pick fish , place fish on towel"
-        );
+        assert_eq!(normalize_line("pick fish, place fish on towel", &nbp), "pick fish , place fish on towel");
         assert_eq!(normalize_line("wait... ok.", &nbp), "wait ... ok .");
         assert_eq!(normalize_line("don't", &nbp), "don 't");
     }

@@ -100,9 +100,7 @@ impl<'a> Sections<'a> {
         match lines.next() {
             Some(l) if l == MAGIC => {}
             other => {
-                return Err(bad(format!(
-                    "not a METEOR resource file (first line {other:?}, want {MAGIC:?})"
-                )));
+                return Err(bad(format!("not a METEOR resource file (first line {other:?}, want {MAGIC:?})")));
             }
         }
         let mut raw = Sections::default();
@@ -125,9 +123,7 @@ impl<'a> Sections<'a> {
             };
             dst.reserve(n);
             for _ in 0..n {
-                let l = lines
-                    .next()
-                    .ok_or_else(|| bad(format!("section {name} truncated")))?;
+                let l = lines.next().ok_or_else(|| bad(format!("section {name} truncated")))?;
                 dst.push(l);
             }
         }
@@ -177,8 +173,7 @@ pub fn read_maybe_gz(path: &Path) -> Result<String, EvalError> {
             .map_err(|e| EvalError::Io(path.to_path_buf(), e))?;
         Ok(s)
     } else {
-        String::from_utf8(bytes)
-            .map_err(|e| EvalError::Resources(format!("{}: not UTF-8: {e}", path.display())))
+        String::from_utf8(bytes).map_err(|e| EvalError::Resources(format!("{}: not UTF-8: {e}", path.display())))
     }
 }
 
@@ -190,12 +185,11 @@ pub struct SynonymDictionary {
 }
 
 const SUFX: [&str; 20] = [
-    "s", "ses", "xes", "zes", "ches", "shes", "men", "ies", "s", "ies", "es", "es", "ed", "ed",
-    "ing", "ing", "er", "est", "er", "est",
+    "s", "ses", "xes", "zes", "ches", "shes", "men", "ies", "s", "ies", "es", "es", "ed", "ed", "ing", "ing", "er",
+    "est", "er", "est",
 ];
-const ADDR: [&str; 20] = [
-    "", "s", "x", "z", "ch", "sh", "man", "y", "", "y", "e", "", "e", "", "e", "", "", "", "e", "e",
-];
+const ADDR: [&str; 20] =
+    ["", "s", "x", "z", "ch", "sh", "man", "y", "", "y", "e", "", "e", "", "e", "", "", "", "e", "e"];
 
 impl SynonymDictionary {
     /// Build from the exceptions and synsets files' lines.
@@ -205,10 +199,7 @@ impl SynonymDictionary {
         while let Some(base) = it.next() {
             let forms = it.next().unwrap_or("");
             for form in java_tokens(forms) {
-                word_to_bases
-                    .entry(form.to_string())
-                    .or_default()
-                    .push(base.to_string());
+                word_to_bases.entry(form.to_string()).or_default().push(base.to_string());
             }
         }
         let mut word_to_synsets = HashMap::new();
@@ -217,27 +208,20 @@ impl SynonymDictionary {
             let ids = it.next().unwrap_or("");
             let mut set: Vec<i32> = Vec::new();
             for t in java_tokens(ids) {
-                let v: i32 = t.parse().map_err(|_| {
-                    EvalError::Resources(format!("bad synset id {t:?} for {word:?}"))
-                })?;
+                let v: i32 =
+                    t.parse().map_err(|_| EvalError::Resources(format!("bad synset id {t:?} for {word:?}")))?;
                 if !set.contains(&v) {
                     set.push(v);
                 }
             }
             word_to_synsets.insert(word.to_string(), set);
         }
-        Ok(SynonymDictionary {
-            word_to_bases,
-            word_to_synsets,
-        })
+        Ok(SynonymDictionary { word_to_bases, word_to_synsets })
     }
 
     /// `getSynSets(word)`
     pub fn syn_sets(&self, word: &str) -> &[i32] {
-        self.word_to_synsets
-            .get(word)
-            .map(Vec::as_slice)
-            .unwrap_or(&[])
+        self.word_to_synsets.get(word).map(Vec::as_slice).unwrap_or(&[])
     }
 
     /// `getStemSynSets(word)`: synsets of the exception-list bases, else of the WordNet morph.
@@ -417,11 +401,7 @@ impl MeteorResources {
 
     /// Load a resource file (gzip or plain). A directory means `<dir>/meteor-en.v1.gz`.
     pub fn load(path: &Path) -> Result<Self, EvalError> {
-        let file = if path.is_dir() {
-            path.join(FILE_NAME)
-        } else {
-            path.to_path_buf()
-        };
+        let file = if path.is_dir() { path.join(FILE_NAME) } else { path.to_path_buf() };
         if !file.exists() {
             return Err(EvalError::MissingResources(file));
         }
@@ -482,11 +462,8 @@ pub fn restrict(raw: &RawSections, lines: &[Vec<String>]) -> Result<RawSections,
     for w in &words {
         full.keys_reachable(w, &mut keys);
     }
-    let mut out = RawSections {
-        function: raw.function.clone(),
-        nonbreaking: raw.nonbreaking.clone(),
-        ..Default::default()
-    };
+    let mut out =
+        RawSections { function: raw.function.clone(), nonbreaking: raw.nonbreaking.clone(), ..Default::default() };
     for pair in raw.exceptions.chunks(2) {
         let forms = pair.get(1).map(String::as_str).unwrap_or("");
         if java_tokens(forms).any(|f| words.contains(f)) {

@@ -83,9 +83,7 @@ pub enum QuantScheme {
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum QuantError {
     /// The scheme string in the metadata is not one we know.
-    #[error(
-        "unknown quantization scheme {0:?} (expected f32, f16, bf16, int8, int8-gG, int4, int4-gG)"
-    )]
+    #[error("unknown quantization scheme {0:?} (expected f32, f16, bf16, int8, int8-gG, int4, int4-gG)")]
     UnknownScheme(String),
     /// The group size is not allowed for this scheme, or does not divide `k`.
     #[error("{scheme}: group size {group} invalid for k = {k}: {why}")]
@@ -143,11 +141,7 @@ impl QuantScheme {
             match rest {
                 "" => Ok(0),
                 r => {
-                    let g: usize = r
-                        .strip_prefix("-g")
-                        .ok_or_else(bad)?
-                        .parse()
-                        .map_err(|_| bad())?;
+                    let g: usize = r.strip_prefix("-g").ok_or_else(bad)?.parse().map_err(|_| bad())?;
                     if g == 0 { Err(bad()) } else { Ok(g) }
                 }
             }
@@ -158,13 +152,9 @@ impl QuantScheme {
             "bf16" => Ok(QuantScheme::BF16),
             _ => {
                 if let Some(rest) = lower.strip_prefix("int8") {
-                    Ok(QuantScheme::Int8 {
-                        group: group(rest)?,
-                    })
+                    Ok(QuantScheme::Int8 { group: group(rest)? })
                 } else if let Some(rest) = lower.strip_prefix("int4") {
-                    Ok(QuantScheme::Int4 {
-                        group: group(rest)?,
-                    })
+                    Ok(QuantScheme::Int4 { group: group(rest)? })
                 } else {
                     Err(bad())
                 }
@@ -174,21 +164,14 @@ impl QuantScheme {
 
     /// Checks that this scheme can store a matrix with reduction length `k`.
     pub fn validate(&self, k: usize) -> Result<(), QuantError> {
-        let err = |group, why| {
-            Err(QuantError::BadGroup {
-                scheme: self.name(),
-                group,
-                k,
-                why,
-            })
-        };
+        let err = |group, why| Err(QuantError::BadGroup { scheme: self.name(), group, k, why });
         match *self {
             QuantScheme::F32 | QuantScheme::F16 | QuantScheme::BF16 => Ok(()),
             QuantScheme::Int8 { group: 0 } => Ok(()),
             QuantScheme::Int8 { group } => {
                 if group % INT8_GROUP_MULTIPLE != 0 {
                     err(group, "int8 group must be a multiple of 16")
-                } else if k % group != 0 {
+                } else if !k.is_multiple_of(group) {
                     err(group, "k must be a multiple of the group")
                 } else {
                     Ok(())
@@ -197,9 +180,9 @@ impl QuantScheme {
             QuantScheme::Int4 { group } => {
                 if group % INT4_BLOCK != 0 {
                     err(group, "int4 group must be a multiple of 32")
-                } else if k % INT4_BLOCK != 0 {
+                } else if !k.is_multiple_of(INT4_BLOCK) {
                     err(group, "int4 needs k to be a multiple of 32")
-                } else if group != 0 && k % group != 0 {
+                } else if group != 0 && !k.is_multiple_of(group) {
                     err(group, "k must be a multiple of the group")
                 } else {
                     Ok(())
@@ -346,14 +329,7 @@ impl<'a> QMatrix<'a> {
             if got == expected {
                 Ok(())
             } else {
-                Err(QuantError::BadLength {
-                    scheme: scheme.name(),
-                    n,
-                    k,
-                    what,
-                    got,
-                    expected,
-                })
+                Err(QuantError::BadLength { scheme: scheme.name(), n, k, what, got, expected })
             }
         };
         check("data", data.len(), scheme.data_bytes(n, k))?;
@@ -370,17 +346,9 @@ impl<'a> QMatrix<'a> {
             QuantScheme::Int8 { group: 0 } | QuantScheme::Int4 { group: 0 } => {
                 Scales::PerRow(cast_or_copy(scales, f32_le))
             }
-            QuantScheme::Int8 { .. } | QuantScheme::Int4 { .. } => {
-                Scales::Group(cast_or_copy(scales, u16_le))
-            }
+            QuantScheme::Int8 { .. } | QuantScheme::Int4 { .. } => Scales::Group(cast_or_copy(scales, u16_le)),
         };
-        Ok(QMatrix {
-            scheme,
-            n,
-            k,
-            data,
-            scales,
-        })
+        Ok(QMatrix { scheme, n, k, data, scales })
     }
 
     /// A zero-copy f32 view over `w[n, k]`.
@@ -388,29 +356,13 @@ impl<'a> QMatrix<'a> {
     /// # Panics
     /// If `w.len() != n * k`.
     pub fn from_f32(w: &'a [f32], n: usize, k: usize) -> Self {
-        assert_eq!(
-            w.len(),
-            n * k,
-            "QMatrix::from_f32: {} values for [{n}, {k}]",
-            w.len()
-        );
-        QMatrix {
-            scheme: QuantScheme::F32,
-            n,
-            k,
-            data: Data::F32(Cow::Borrowed(w)),
-            scales: Scales::None,
-        }
+        assert_eq!(w.len(), n * k, "QMatrix::from_f32: {} values for [{n}, {k}]", w.len());
+        QMatrix { scheme: QuantScheme::F32, n, k, data: Data::F32(Cow::Borrowed(w)), scales: Scales::None }
     }
 
     /// Quantizes `w[n, k]` (row-major, PyTorch `[out, in]`) into an owned
     /// matrix. Fails if `scheme` cannot store reduction length `k`.
-    pub fn quantize(
-        w: &[f32],
-        n: usize,
-        k: usize,
-        scheme: QuantScheme,
-    ) -> Result<QMatrix<'static>, QuantError> {
+    pub fn quantize(w: &[f32], n: usize, k: usize, scheme: QuantScheme) -> Result<QMatrix<'static>, QuantError> {
         scheme.validate(k)?;
         if w.len() != n * k {
             return Err(QuantError::BadLength {
@@ -460,10 +412,7 @@ impl<'a> QMatrix<'a> {
                     |row, dst: &mut [u8], s| {
                         let inv = if s == 0.0 { 0.0 } else { 1.0 / s };
                         let nib = |v: f32| ((v * inv).round().clamp(-8.0, 7.0) as i32 + 8) as u8;
-                        for (blk, d) in row
-                            .chunks_exact(INT4_BLOCK)
-                            .zip(dst.chunks_exact_mut(INT4_BLOCK / 2))
-                        {
+                        for (blk, d) in row.chunks_exact(INT4_BLOCK).zip(dst.chunks_exact_mut(INT4_BLOCK / 2)) {
                             for j in 0..16 {
                                 d[j] = nib(blk[j]) | (nib(blk[j + 16]) << 4);
                             }
@@ -475,13 +424,7 @@ impl<'a> QMatrix<'a> {
                 (Data::I4(Cow::Owned(q)), make_scales(group, n, s_row, s_grp))
             }
         };
-        Ok(QMatrix {
-            scheme,
-            n,
-            k,
-            data,
-            scales,
-        })
+        Ok(QMatrix { scheme, n, k, data, scales })
     }
 
     /// The storage scheme.
@@ -567,13 +510,7 @@ impl<'a> QMatrix<'a> {
     /// If `r >= n` or `dst.len() != k`.
     pub fn dequantize_row(&self, r: usize, dst: &mut [f32]) {
         assert!(r < self.n, "dequantize_row: row {r} of {}", self.n);
-        assert_eq!(
-            dst.len(),
-            self.k,
-            "dequantize_row: dst has {} values, k = {}",
-            dst.len(),
-            self.k
-        );
+        assert_eq!(dst.len(), self.k, "dequantize_row: dst has {} values, k = {}", dst.len(), self.k);
         super::kernels::scalar::dequant(self.k, self.rows(r, r + 1), dst);
     }
 
@@ -611,14 +548,8 @@ fn quantize_rows<T>(
     for (row, qrow) in w.chunks_exact(k).zip(q.chunks_exact_mut(k / per_byte)) {
         for (wg, qg) in row.chunks_exact(g).zip(qrow.chunks_exact_mut(g / per_byte)) {
             // The weight of largest magnitude, with its sign.
-            let wmax = wg
-                .iter()
-                .fold(0.0f32, |a, &v| if v.abs() > a.abs() { v } else { a });
-            let s = if qmax == 127.0 {
-                wmax.abs() / 127.0
-            } else {
-                wmax / -8.0
-            };
+            let wmax = wg.iter().fold(0.0f32, |a, &v| if v.abs() > a.abs() { v } else { a });
+            let s = if qmax == 127.0 { wmax.abs() / 127.0 } else { wmax / -8.0 };
             let s = if group == 0 {
                 s_row.push(s);
                 s
@@ -660,15 +591,9 @@ mod tests {
         ] {
             assert_eq!(QuantScheme::parse(&s.name()), Ok(s));
         }
-        assert_eq!(
-            QuantScheme::parse("INT4-G128"),
-            Ok(QuantScheme::Int4 { group: 128 })
-        );
+        assert_eq!(QuantScheme::parse("INT4-G128"), Ok(QuantScheme::Int4 { group: 128 }));
         for bad in ["int8-g0", "int4-32", "q4_0", "", "int8-gx"] {
-            assert!(
-                matches!(QuantScheme::parse(bad), Err(QuantError::UnknownScheme(_))),
-                "{bad}"
-            );
+            assert!(matches!(QuantScheme::parse(bad), Err(QuantError::UnknownScheme(_))), "{bad}");
         }
     }
 
@@ -683,10 +608,7 @@ mod tests {
         assert!(QMatrix::quantize(&w, 2, 96, QuantScheme::Int4 { group: 64 }).is_err());
         assert!(QMatrix::quantize(&w, 2, 96, QuantScheme::Int4 { group: 32 }).is_ok());
         assert!(QMatrix::quantize(&w, 2, 96, QuantScheme::Int4 { group: 0 }).is_ok());
-        assert!(matches!(
-            QMatrix::quantize(&w, 3, 96, QuantScheme::F16),
-            Err(QuantError::BadLength { .. })
-        ));
+        assert!(matches!(QMatrix::quantize(&w, 3, 96, QuantScheme::F16), Err(QuantError::BadLength { .. })));
     }
 
     #[test]
@@ -706,9 +628,7 @@ mod tests {
     #[test]
     fn from_bytes_round_trip_and_misalignment() {
         let (n, k) = (3, 64);
-        let w: Vec<f32> = (0..n * k)
-            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0)
-            .collect();
+        let w: Vec<f32> = (0..n * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0).collect();
         for scheme in [
             QuantScheme::F32,
             QuantScheme::F16,
@@ -730,14 +650,8 @@ mod tests {
                 let s_off = (off + d.len()).next_multiple_of(4) + off;
                 bytes[s_off..s_off + s.len()].copy_from_slice(&s);
                 let bytes: &[u8] = bytes;
-                let v = QMatrix::from_bytes(
-                    scheme,
-                    n,
-                    k,
-                    &bytes[off..off + d.len()],
-                    &bytes[s_off..s_off + s.len()],
-                )
-                .unwrap();
+                let v = QMatrix::from_bytes(scheme, n, k, &bytes[off..off + d.len()], &bytes[s_off..s_off + s.len()])
+                    .unwrap();
                 assert_eq!(v.to_f32(), reference, "{scheme} offset {off}");
                 // Aligned: zero-copy. Offset 1: the f32/f16 parts are copied.
                 assert_eq!(v.is_borrowed(), off == 0, "{scheme} offset {off}");

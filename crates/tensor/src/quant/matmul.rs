@@ -49,27 +49,10 @@ pub fn matmul_q(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &mut [f32
 ///
 /// # Panics
 /// If `x.len() != m * k`, `out.len() != m * n` or `bias.len() != n`.
-pub fn matmul_q_with(
-    kernel: Kernel,
-    x: &[f32],
-    w: &QMatrix<'_>,
-    bias: Option<&[f32]>,
-    out: &mut [f32],
-    m: usize,
-) {
+pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &mut [f32], m: usize) {
     let (n, k) = (w.n(), w.k());
-    assert_eq!(
-        x.len(),
-        m * k,
-        "matmul_q: x has {} values, shape [{m}, {k}]",
-        x.len()
-    );
-    assert_eq!(
-        out.len(),
-        m * n,
-        "matmul_q: out has {} values, shape [{m}, {n}]",
-        out.len()
-    );
+    assert_eq!(x.len(), m * k, "matmul_q: x has {} values, shape [{m}, {k}]", x.len());
+    assert_eq!(out.len(), m * n, "matmul_q: out has {} values, shape [{m}, {n}]", out.len());
     if let Some(b) = bias {
         assert_eq!(b.len(), n, "matmul_q: bias has {} values, n = {n}", b.len());
     }
@@ -88,52 +71,32 @@ pub fn matmul_q_with(
     let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
     if m <= GEMV_MAX_M {
         let rows = gemv_task_rows(w);
-        out_mat
-            .par_col_chunks_mut(rows)
-            .enumerate()
-            .for_each(|(c, o)| {
-                let (r0, nr) = (c * rows, o.ncols());
-                let mut rows: Vec<&mut [f32]> = o
-                    .row_iter_mut()
-                    .map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut())
-                    .collect();
-                kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows);
-                for o_i in rows {
-                    add_bias(o_i, bias, r0);
-                }
-            });
+        out_mat.par_col_chunks_mut(rows).enumerate().for_each(|(c, o)| {
+            let (r0, nr) = (c * rows, o.ncols());
+            let mut rows: Vec<&mut [f32]> =
+                o.row_iter_mut().map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut()).collect();
+            kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows);
+            for o_i in rows {
+                add_bias(o_i, bias, r0);
+            }
+        });
     } else {
         let x = MatRef::from_row_major_slice(x, m, k);
-        out_mat
-            .par_col_chunks_mut(GEMM_PANEL)
-            .enumerate()
-            .for_each(|(c, mut o)| {
-                let (r0, nr) = (c * GEMM_PANEL, o.ncols());
-                let wr = w.rows(r0, r0 + nr);
-                with_panel(kernel, k, wr, nr, |panel| {
-                    // o[m, nr] = x[m, k] · panel[nr, k]ᵀ
-                    let p = MatRef::from_row_major_slice(panel, nr, k);
-                    matmul(
-                        o.rb_mut(),
-                        Accum::Replace,
-                        x,
-                        p.transpose(),
-                        1.0f32,
-                        Par::Seq,
-                    );
-                });
-                if bias.is_some() {
-                    for i in 0..m {
-                        let o_i = o
-                            .rb_mut()
-                            .row_mut(i)
-                            .try_as_row_major_mut()
-                            .expect("row-major")
-                            .as_slice_mut();
-                        add_bias(o_i, bias, r0);
-                    }
-                }
+        out_mat.par_col_chunks_mut(GEMM_PANEL).enumerate().for_each(|(c, mut o)| {
+            let (r0, nr) = (c * GEMM_PANEL, o.ncols());
+            let wr = w.rows(r0, r0 + nr);
+            with_panel(kernel, k, wr, nr, |panel| {
+                // o[m, nr] = x[m, k] · panel[nr, k]ᵀ
+                let p = MatRef::from_row_major_slice(panel, nr, k);
+                matmul(o.rb_mut(), Accum::Replace, x, p.transpose(), 1.0f32, Par::Seq);
             });
+            if bias.is_some() {
+                for i in 0..m {
+                    let o_i = o.rb_mut().row_mut(i).try_as_row_major_mut().expect("row-major").as_slice_mut();
+                    add_bias(o_i, bias, r0);
+                }
+            }
+        });
     }
 }
 

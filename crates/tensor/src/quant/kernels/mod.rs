@@ -42,8 +42,7 @@ pub enum KernelKind {
 
 impl KernelKind {
     /// All kinds, in order of preference (best first).
-    pub const PREFERENCE: [KernelKind; 3] =
-        [KernelKind::Avx512, KernelKind::Avx2, KernelKind::Scalar];
+    pub const PREFERENCE: [KernelKind; 3] = [KernelKind::Avx512, KernelKind::Avx2, KernelKind::Scalar];
 
     /// The `AVBLIP_KERNEL` spelling: `scalar`, `avx2`, `avx512`.
     pub fn name(self) -> &'static str {
@@ -56,9 +55,7 @@ impl KernelKind {
 
     /// Parses [`KernelKind::name`].
     pub fn parse(s: &str) -> Option<Self> {
-        Self::PREFERENCE
-            .into_iter()
-            .find(|k| k.name().eq_ignore_ascii_case(s.trim()))
+        Self::PREFERENCE.into_iter().find(|k| k.name().eq_ignore_ascii_case(s.trim()))
     }
 }
 
@@ -94,17 +91,12 @@ impl Kernel {
 
     /// The portable scalar kernel (always available).
     pub fn scalar() -> Self {
-        Kernel {
-            inner: Inner::Scalar,
-        }
+        Kernel { inner: Inner::Scalar }
     }
 
     /// The best kernel this host supports.
     pub fn best() -> Self {
-        KernelKind::PREFERENCE
-            .into_iter()
-            .find_map(Kernel::new)
-            .unwrap_or_else(Kernel::scalar)
+        KernelKind::PREFERENCE.into_iter().find_map(Kernel::new).unwrap_or_else(Kernel::scalar)
     }
 
     /// Which family this is.
@@ -129,13 +121,7 @@ impl Kernel {
                 "generic-i8f32-scalar",
                 "generic-i4f32-scalar",
             ],
-            [
-                "x86_64-f32-avx2",
-                "x86_64-f16f32-avx2",
-                "x86_64-bf16f32-avx2",
-                "x86_64-i8f32-avx2",
-                "x86_64-i4f32-avx2",
-            ],
+            ["x86_64-f32-avx2", "x86_64-f16f32-avx2", "x86_64-bf16f32-avx2", "x86_64-i8f32-avx2", "x86_64-i4f32-avx2"],
             [
                 "x86_64-f32-avx512",
                 "x86_64-f16f32-avx512",
@@ -201,12 +187,10 @@ pub(crate) fn check_rows(k: usize, w: Rows<'_>, n: usize) {
         Rows::F32(d) => d.len() >= n * k,
         Rows::F16(d) | Rows::BF16(d) => d.len() >= n * k,
         Rows::I8(q, s) => q.len() >= n * k && s.len() >= n,
-        Rows::I8G(q, s, g) => {
-            g > 0 && g % 16 == 0 && k % g == 0 && q.len() >= n * k && s.len() >= n * (k / g)
-        }
-        Rows::I4(q, s) => k % 32 == 0 && q.len() >= n * k / 2 && s.len() >= n,
+        Rows::I8G(q, s, g) => g > 0 && g % 16 == 0 && k.is_multiple_of(g) && q.len() >= n * k && s.len() >= n * (k / g),
+        Rows::I4(q, s) => k.is_multiple_of(32) && q.len() >= n * k / 2 && s.len() >= n,
         Rows::I4G(q, s, g) => {
-            g > 0 && g % 32 == 0 && k % g == 0 && q.len() >= n * k / 2 && s.len() >= n * (k / g)
+            g > 0 && g % 32 == 0 && k.is_multiple_of(g) && q.len() >= n * k / 2 && s.len() >= n * (k / g)
         }
     };
     assert!(ok, "quant kernel: weights do not hold {n} rows of k = {k}");
@@ -214,10 +198,7 @@ pub(crate) fn check_rows(k: usize, w: Rows<'_>, n: usize) {
 
 /// Every kernel this host can run, scalar first.
 pub fn available_kernels() -> Vec<KernelKind> {
-    let mut v: Vec<KernelKind> = KernelKind::PREFERENCE
-        .into_iter()
-        .filter(|&k| Kernel::new(k).is_some())
-        .collect();
+    let mut v: Vec<KernelKind> = KernelKind::PREFERENCE.into_iter().filter(|&k| Kernel::new(k).is_some()).collect();
     v.reverse();
     v
 }
@@ -229,22 +210,13 @@ pub fn choose_kernel(forced: Option<&str>) -> Result<Kernel, QuantError> {
         None => Ok(Kernel::best()),
         Some(s) => {
             let kind = KernelKind::parse(s).ok_or_else(|| {
-                QuantError::BadKernel(
-                    s.to_string(),
-                    "unknown kernel; expected scalar, avx2 or avx512".into(),
-                )
+                QuantError::BadKernel(s.to_string(), "unknown kernel; expected scalar, avx2 or avx512".into())
             })?;
             Kernel::new(kind).ok_or_else(|| {
-                let avail: Vec<_> = available_kernels()
-                    .into_iter()
-                    .map(KernelKind::name)
-                    .collect();
+                let avail: Vec<_> = available_kernels().into_iter().map(KernelKind::name).collect();
                 QuantError::BadKernel(
                     s.to_string(),
-                    format!(
-                        "not supported by this CPU (available: {})",
-                        avail.join(", ")
-                    ),
+                    format!("not supported by this CPU (available: {})", avail.join(", ")),
                 )
             })
         }
@@ -257,9 +229,7 @@ pub fn choose_kernel(forced: Option<&str>) -> Result<Kernel, QuantError> {
 /// [`crate::quant::matmul_q`] panics with the same message otherwise.
 pub fn selected_kernel() -> Result<Kernel, QuantError> {
     static SELECTED: OnceLock<Result<Kernel, QuantError>> = OnceLock::new();
-    SELECTED
-        .get_or_init(|| choose_kernel(std::env::var(KERNEL_ENV).ok().as_deref()))
-        .clone()
+    SELECTED.get_or_init(|| choose_kernel(std::env::var(KERNEL_ENV).ok().as_deref())).clone()
 }
 
 #[cfg(test)]
@@ -269,18 +239,9 @@ mod tests {
     #[test]
     fn choose_kernel_env_values() {
         assert_eq!(choose_kernel(None).unwrap().kind(), Kernel::best().kind());
-        assert_eq!(
-            choose_kernel(Some("")).unwrap().kind(),
-            Kernel::best().kind()
-        );
-        assert_eq!(
-            choose_kernel(Some("scalar")).unwrap().kind(),
-            KernelKind::Scalar
-        );
-        assert!(matches!(
-            choose_kernel(Some("neon9")),
-            Err(QuantError::BadKernel(..))
-        ));
+        assert_eq!(choose_kernel(Some("")).unwrap().kind(), Kernel::best().kind());
+        assert_eq!(choose_kernel(Some("scalar")).unwrap().kind(), KernelKind::Scalar);
+        assert!(matches!(choose_kernel(Some("neon9")), Err(QuantError::BadKernel(..))));
         for kind in KernelKind::PREFERENCE {
             let r = choose_kernel(Some(kind.name()));
             assert_eq!(r.is_ok(), available_kernels().contains(&kind), "{kind:?}");
@@ -290,15 +251,9 @@ mod tests {
     #[test]
     fn names() {
         let k = Kernel::scalar();
-        assert_eq!(
-            k.name(QuantScheme::Int8 { group: 0 }),
-            "generic-i8f32-scalar"
-        );
+        assert_eq!(k.name(QuantScheme::Int8 { group: 0 }), "generic-i8f32-scalar");
         if let Some(k) = Kernel::new(KernelKind::Avx512) {
-            assert_eq!(
-                k.name(QuantScheme::Int4 { group: 32 }),
-                "x86_64-i4f32-avx512"
-            );
+            assert_eq!(k.name(QuantScheme::Int4 { group: 32 }), "x86_64-i4f32-avx512");
         }
     }
 }

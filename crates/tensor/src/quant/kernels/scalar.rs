@@ -50,8 +50,7 @@ pub(crate) fn gemv(x: &[f32], k: usize, w: Rows<'_>, out: &mut [f32]) {
             Rows::I8G(q, s, g) => {
                 let ng = k / g;
                 (0..ng).fold(0.0, |acc, gi| {
-                    acc + h2f(s[r * ng + gi])
-                        * dot(x, gi * g..(gi + 1) * g, |j| q[r * k + j] as f32)
+                    acc + h2f(s[r * ng + gi]) * dot(x, gi * g..(gi + 1) * g, |j| q[r * k + j] as f32)
                 })
             }
             Rows::I4(q, s) => {
@@ -60,9 +59,8 @@ pub(crate) fn gemv(x: &[f32], k: usize, w: Rows<'_>, out: &mut [f32]) {
             }
             Rows::I4G(q, s, g) => {
                 let (ng, row) = (k / g, &q[r * k / 2..(r + 1) * k / 2]);
-                (0..ng).fold(0.0, |acc, gi| {
-                    acc + h2f(s[r * ng + gi]) * dot(x, gi * g..(gi + 1) * g, |j| nibble(row, j))
-                })
+                (0..ng)
+                    .fold(0.0, |acc, gi| acc + h2f(s[r * ng + gi]) * dot(x, gi * g..(gi + 1) * g, |j| nibble(row, j)))
             }
         };
     }

@@ -24,9 +24,8 @@ impl Avx2Isa {
     /// Detects the features at run time. The list must match the
     /// `#[target_feature]` attributes below.
     pub fn new() -> Option<Self> {
-        let ok = is_x86_feature_detected!("avx2")
-            && is_x86_feature_detected!("fma")
-            && is_x86_feature_detected!("f16c");
+        let ok =
+            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c");
         ok.then_some(Avx2Isa { _private: () })
     }
 }
@@ -148,11 +147,7 @@ unsafe fn load_i4_block(p: *const u8) -> [__m256; 4] {
 /// `x..x+k` and `w..w+RR*k` readable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn dot_rows<L: Load8, const RR: usize>(
-    x: *const f32,
-    k: usize,
-    w: *const L::Elem,
-) -> [f32; RR] {
+unsafe fn dot_rows<L: Load8, const RR: usize>(x: *const f32, k: usize, w: *const L::Elem) -> [f32; RR] {
     let mut a0 = [_mm256_setzero_ps(); RR];
     let mut a1 = [_mm256_setzero_ps(); RR];
     let mut j = 0;
@@ -206,13 +201,7 @@ unsafe fn dot_rows<L: Load8, const RR: usize>(
 /// `x..x+k`, `w..w+RR*k`, `s..s+RR*(k/g)` readable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn dot_rows_i8g<const RR: usize>(
-    x: *const f32,
-    k: usize,
-    g: usize,
-    w: *const i8,
-    s: *const u16,
-) -> [f32; RR] {
+unsafe fn dot_rows_i8g<const RR: usize>(x: *const f32, k: usize, g: usize, w: *const i8, s: *const u16) -> [f32; RR] {
     let ng = k / g;
     let mut tot = [_mm256_setzero_ps(); RR];
     for gi in 0..ng {
@@ -252,13 +241,7 @@ unsafe fn dot_rows_i8g<const RR: usize>(
 /// `w` (stride `k/2` bytes); features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn i4_blocks<const RR: usize>(
-    x: *const f32,
-    k: usize,
-    w: *const u8,
-    b0: usize,
-    b1: usize,
-) -> [__m256; RR] {
+unsafe fn i4_blocks<const RR: usize>(x: *const f32, k: usize, w: *const u8, b0: usize, b1: usize) -> [__m256; RR] {
     let mut a0 = [_mm256_setzero_ps(); RR];
     let mut a1 = [_mm256_setzero_ps(); RR];
     for b in b0..b1 {
@@ -317,13 +300,7 @@ pub(super) fn gemv(_isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [f
                 }
             }
             Rows::I8G(q, s, g) => {
-                run!(dot_rows_i8g(
-                    xp,
-                    k,
-                    g,
-                    q.as_ptr().add(r0 * k),
-                    s.as_ptr().add(r0 * (k / g))
-                ))
+                run!(dot_rows_i8g(xp, k, g, q.as_ptr().add(r0 * k), s.as_ptr().add(r0 * (k / g))))
             }
             Rows::I4(q, s) => {
                 let p = q.as_ptr().wrapping_add(r0 * k / 2);
@@ -375,13 +352,7 @@ fn hsum_safe(_isa: Avx2Isa, v: __m256) -> f32 {
 /// features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn i4_group_rows<const RR: usize>(
-    x: *const f32,
-    k: usize,
-    g: usize,
-    w: *const u8,
-    s: *const u16,
-) -> [f32; RR] {
+unsafe fn i4_group_rows<const RR: usize>(x: *const f32, k: usize, g: usize, w: *const u8, s: *const u16) -> [f32; RR] {
     let ng = k / g;
     let mut tot = [_mm256_setzero_ps(); RR];
     for gi in 0..ng {
@@ -406,19 +377,10 @@ unsafe fn i4_group_rows<const RR: usize>(
 /// `w..w+len` readable, `dst..dst+len` writable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn dequant_run<L: Load8>(
-    w: *const L::Elem,
-    len: usize,
-    scale: Option<__m256>,
-    dst: *mut f32,
-) {
+unsafe fn dequant_run<L: Load8>(w: *const L::Elem, len: usize, scale: Option<__m256>, dst: *mut f32) {
     let mut j = 0;
     let mul = |v| {
-        if let Some(s) = scale {
-            _mm256_mul_ps(v, s)
-        } else {
-            v
-        }
+        if let Some(s) = scale { _mm256_mul_ps(v, s) } else { v }
     };
     // SAFETY (loads and stores): j + 8 <= len, or the padded tail.
     while j + 8 <= len {
@@ -460,21 +422,12 @@ unsafe fn dequant_impl(k: usize, w: Rows<'_>, dst: &mut [f32]) {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             Rows::BF16(v) => unsafe { dequant_run::<BF16s>(v.as_ptr().add(r * k), k, None, d) },
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            Rows::I8(q, s) => unsafe {
-                dequant_run::<I8s>(q.as_ptr().add(r * k), k, Some(_mm256_set1_ps(s[r])), d)
-            },
+            Rows::I8(q, s) => unsafe { dequant_run::<I8s>(q.as_ptr().add(r * k), k, Some(_mm256_set1_ps(s[r])), d) },
             Rows::I8G(q, s, g) => {
                 for gi in 0..k / g {
                     let sv = splat_f16(s[r * (k / g) + gi]);
                     // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    unsafe {
-                        dequant_run::<I8s>(
-                            q.as_ptr().add(r * k + gi * g),
-                            g,
-                            Some(sv),
-                            d.add(gi * g),
-                        )
-                    }
+                    unsafe { dequant_run::<I8s>(q.as_ptr().add(r * k + gi * g), g, Some(sv), d.add(gi * g)) }
                 }
             }
             Rows::I4(q, _) | Rows::I4G(q, _, _) => {
@@ -505,7 +458,7 @@ pub(super) fn dequant(_isa: Avx2Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
     if k == 0 {
         return;
     }
-    assert!(dst.len() % k == 0);
+    assert!(dst.len().is_multiple_of(k));
     super::check_rows(k, w, dst.len() / k);
     // SAFETY: `_isa` proves the target features; `check_rows` passed.
     unsafe { dequant_impl(k, w, dst) }

@@ -152,9 +152,7 @@ impl Load16 for I8s {
     #[inline]
     unsafe fn load_tail(p: *const i8, len: usize) -> __m512 {
         // SAFETY: only the first `len` lanes, which are readable, are accessed.
-        _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(unsafe {
-            _mm_maskz_loadu_epi8(tail_mask(len), p)
-        }))
+        _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(unsafe { _mm_maskz_loadu_epi8(tail_mask(len), p) }))
     }
 }
 
@@ -207,9 +205,7 @@ fn prefetch(p: *const u8, bytes: usize) {
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 #[inline]
 fn i4_lut() -> __m512 {
-    _mm512_setr_ps(
-        -8.0, -7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0,
-    )
+    _mm512_setr_ps(-8.0, -7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)
 }
 
 /// `Σ_j w[r][j] · x_i[j]` for `RR` consecutive rows of stride `k` and `MX`
@@ -236,12 +232,7 @@ unsafe fn dot_rows<L: Load16, const RR: usize, const MX: usize>(
         let mut xv = [[_mm512_setzero_ps(); 2]; MX];
         for i in 0..MX {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            xv[i] = unsafe {
-                [
-                    _mm512_loadu_ps(x[i].add(j)),
-                    _mm512_loadu_ps(x[i].add(j + 16)),
-                ]
-            };
+            xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(j)), _mm512_loadu_ps(x[i].add(j + 16))] };
         }
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
@@ -366,12 +357,7 @@ unsafe fn dot_rows_i4<const RR: usize, const MX: usize>(
         let mut xv = [[_mm512_setzero_ps(); 2]; MX];
         for i in 0..MX {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            xv[i] = unsafe {
-                [
-                    _mm512_loadu_ps(x[i].add(32 * b)),
-                    _mm512_loadu_ps(x[i].add(32 * b + 16)),
-                ]
-            };
+            xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
         }
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
@@ -420,12 +406,7 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
             let mut xv = [[_mm512_setzero_ps(); 2]; MX];
             for i in 0..MX {
                 // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                xv[i] = unsafe {
-                    [
-                        _mm512_loadu_ps(x[i].add(32 * b)),
-                        _mm512_loadu_ps(x[i].add(32 * b + 16)),
-                    ]
-                };
+                xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
             }
             for r in 0..RR {
                 // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
@@ -502,17 +483,17 @@ unsafe fn gemv_mx<const MX: usize>(
     // guarantees the group rules each kernel relies on.
     match w {
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::F32(d) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k))
-        }),
+        Rows::F32(d) => {
+            for_row_blocks!(outs, MX, |r0, RR| unsafe { dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) })
+        }
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::F16(d) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k))
-        }),
+        Rows::F16(d) => {
+            for_row_blocks!(outs, MX, |r0, RR| unsafe { dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) })
+        }
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::BF16(d) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k))
-        }),
+        Rows::BF16(d) => {
+            for_row_blocks!(outs, MX, |r0, RR| unsafe { dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) })
+        }
         Rows::I8(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             let v = unsafe { dot_rows::<I8s, RR, MX>(x, k, q.as_ptr().add(r0 * k)) };
@@ -520,13 +501,7 @@ unsafe fn gemv_mx<const MX: usize>(
         }),
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
         Rows::I8G(q, _, g) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows_i8g::<RR, MX>(
-                x,
-                k,
-                g,
-                q.as_ptr().add(r0 * k),
-                sf.as_ptr().add(r0 * (k / g)),
-            )
+            dot_rows_i8g::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k), sf.as_ptr().add(r0 * (k / g)))
         }),
         Rows::I4(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
@@ -535,13 +510,7 @@ unsafe fn gemv_mx<const MX: usize>(
         }),
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
         Rows::I4G(q, _, g) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows_i4g::<RR, MX>(
-                x,
-                k,
-                g,
-                q.as_ptr().add(r0 * k / 2),
-                sf.as_ptr().add(r0 * (k / g)),
-            )
+            dot_rows_i4g::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k / 2), sf.as_ptr().add(r0 * (k / g)))
         }),
     }
 }
@@ -558,15 +527,8 @@ pub(super) fn gemv(isa: Avx512Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [
         return;
     }
     let n = out[0].len();
-    assert!(
-        x.len() >= m * k,
-        "gemv: x has {} values for {m} rows of k = {k}",
-        x.len()
-    );
-    assert!(
-        out.iter().all(|o| o.len() == n),
-        "gemv: output rows differ in length"
-    );
+    assert!(x.len() >= m * k, "gemv: x has {} values for {m} rows of k = {k}", x.len());
+    assert!(out.iter().all(|o| o.len() == n), "gemv: output rows differ in length");
     super::check_rows(k, w, n);
     let xp = |i: usize| x[i * k..].as_ptr();
     // Group scales as f32, once per call (F16C, via `half`): the kernels
@@ -583,21 +545,10 @@ pub(super) fn gemv(isa: Avx512Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [
         let mut i = 0;
         while i < m {
             if i + MX_MAX <= m {
-                let [o0, o1] = &mut out[i..i + 2] else {
-                    unreachable!()
-                };
+                let [o0, o1] = &mut out[i..i + 2] else { unreachable!() };
                 // SAFETY: rows i, i+1 of x hold k values each; output
                 // lengths, `check_rows` and the f32 scales checked above.
-                unsafe {
-                    gemv_mx::<2>(
-                        isa,
-                        [xp(i), xp(i + 1)],
-                        k,
-                        w,
-                        sf,
-                        &mut [&mut **o0, &mut **o1],
-                    )
-                };
+                unsafe { gemv_mx::<2>(isa, [xp(i), xp(i + 1)], k, w, sf, &mut [&mut **o0, &mut **o1]) };
                 i += 2;
             } else {
                 // SAFETY: as above, for row i.
@@ -619,12 +570,7 @@ thread_local! {
 /// `w..w+len` readable, `dst..dst+len` writable; features present.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 #[inline]
-unsafe fn dequant_run<L: Load16>(
-    w: *const L::Elem,
-    len: usize,
-    scale: Option<__m512>,
-    dst: *mut f32,
-) {
+unsafe fn dequant_run<L: Load16>(w: *const L::Elem, len: usize, scale: Option<__m512>, dst: *mut f32) {
     let mut j = 0;
     // SAFETY (loads and stores): j + 16 <= len, or the masked tail of
     // `len - j` lanes.
@@ -673,39 +619,26 @@ unsafe fn dequant_impl(k: usize, w: Rows<'_>, dst: &mut [f32]) {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             Rows::BF16(v) => unsafe { dequant_run::<BF16s>(v.as_ptr().add(r * k), k, None, d) },
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            Rows::I8(q, s) => unsafe {
-                dequant_run::<I8s>(q.as_ptr().add(r * k), k, Some(_mm512_set1_ps(s[r])), d)
-            },
+            Rows::I8(q, s) => unsafe { dequant_run::<I8s>(q.as_ptr().add(r * k), k, Some(_mm512_set1_ps(s[r])), d) },
             Rows::I8G(q, s, g) => {
                 for gi in 0..k / g {
                     let sv = splat_f16(s[r * (k / g) + gi]);
                     // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    unsafe {
-                        dequant_run::<I8s>(
-                            q.as_ptr().add(r * k + gi * g),
-                            g,
-                            Some(sv),
-                            d.add(gi * g),
-                        )
-                    }
+                    unsafe { dequant_run::<I8s>(q.as_ptr().add(r * k + gi * g), g, Some(sv), d.add(gi * g)) }
                 }
             }
             Rows::I4(q, s) => {
                 for b in 0..k / 32 {
                     let sv = _mm512_set1_ps(s[r]);
                     // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    unsafe {
-                        dequant_i4_block(q.as_ptr().add(r * k / 2 + 16 * b), lut, sv, d.add(32 * b))
-                    }
+                    unsafe { dequant_i4_block(q.as_ptr().add(r * k / 2 + 16 * b), lut, sv, d.add(32 * b)) }
                 }
             }
             Rows::I4G(q, s, g) => {
                 for b in 0..k / 32 {
                     let sv = splat_f16(s[r * (k / g) + 32 * b / g]);
                     // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    unsafe {
-                        dequant_i4_block(q.as_ptr().add(r * k / 2 + 16 * b), lut, sv, d.add(32 * b))
-                    }
+                    unsafe { dequant_i4_block(q.as_ptr().add(r * k / 2 + 16 * b), lut, sv, d.add(32 * b)) }
                 }
             }
         }
@@ -736,7 +669,7 @@ pub(super) fn dequant(_isa: Avx512Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
     if k == 0 {
         return;
     }
-    assert!(dst.len() % k == 0);
+    assert!(dst.len().is_multiple_of(k));
     super::check_rows(k, w, dst.len() / k);
     // SAFETY: `_isa` proves the target features; `check_rows` passed.
     unsafe { dequant_impl(k, w, dst) }
