@@ -1,1 +1,106 @@
-fn main() {}
+//! f32 kernels at the shapes the models run: OPT-2.7B decode (m = 1) and
+//! prefill (m = 64, 300) projections through faer, the Q-former's 768/3072
+//! layers over 32 queries, fused attention for the Q-former cross-attention
+//! (32 queries × 100 frames) and for OPT-2.7B decode over a 300-token cache.
+//! Each benchmark id starts with the kernel name. Quantized kernels: benches/quant.rs.
+//!
+//! `cargo bench --bench kernels` (2-thread pool, small sample sizes).
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use avblip_tensor::ThreadPool;
+use avblip_tensor::attention::{AttnDims, Mask, attention};
+use avblip_tensor::matmul::linear;
+use avblip_tensor::ops::{gelu, layer_norm, log_softmax};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+
+fn random(len: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..len)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn bench_linear(c: &mut Criterion) {
+    let pool = ThreadPool::new(2).unwrap();
+    let mut g = c.benchmark_group("faer-f32-linear");
+    g.sample_size(10).measurement_time(Duration::from_secs(3));
+    // (m, n, k): OPT-2.7B decode and prefill, Q-former layers over 32 queries.
+    for &(m, n, k) in &[
+        (1, 2560, 2560),
+        (1, 10240, 2560),
+        (64, 2560, 2560),
+        (300, 2560, 2560),
+        (32, 768, 768),
+        (32, 3072, 768),
+        (100, 768, 1024),
+    ] {
+        let (x, w, b) = (random(m * k, 1), random(n * k, 2), random(n, 3));
+        let mut y = vec![0.0; m * n];
+        g.throughput(if m == 1 {
+            Throughput::Bytes((n * k * 4) as u64)
+        } else {
+            Throughput::Elements((2 * m * n * k) as u64)
+        });
+        g.bench_with_input(BenchmarkId::from_parameter(format!("{m}x{n}x{k}")), &(), |bch, _| {
+            bch.iter(|| pool.install(|| linear(black_box(&x), m, k, &w, Some(&b), n, &mut y)))
+        });
+    }
+    g.finish();
+}
+
+fn bench_attention(c: &mut Criterion) {
+    let pool = ThreadPool::new(2).unwrap();
+    let mut g = c.benchmark_group("fused-attention-f32");
+    g.sample_size(10).measurement_time(Duration::from_secs(3));
+    // Q-former cross-attention: 32 queries over 100 frames, 12 heads × 64.
+    // OPT-2.7B decode: 1 query (and 5 beams' worth) over 300 cached keys, 32 heads × 80.
+    for &(lq, lk, heads, d, causal) in &[(32, 100, 12, 64, false), (1, 300, 32, 80, true), (64, 64, 32, 80, true)] {
+        let w = heads * d;
+        let (q, k, v) = (random(lq * w, 4), random(lk * w, 5), random(lk * w, 6));
+        let mut out = vec![0.0; lq * w];
+        let dims = AttnDims { lq, lk, heads, head_dim: d };
+        let mask = Mask { causal_past: causal.then(|| lk - lq), key_bias: None };
+        g.throughput(Throughput::Elements((4 * lq * lk * w) as u64));
+        g.bench_with_input(BenchmarkId::from_parameter(format!("q{lq}-k{lk}-h{heads}x{d}")), &(), |bch, _| {
+            bch.iter(|| pool.install(|| attention(black_box(&q), &k, &v, dims, 0.125, mask, &mut out)))
+        });
+    }
+    g.finish();
+}
+
+fn bench_rowwise(c: &mut Criterion) {
+    let pool = ThreadPool::new(2).unwrap();
+    let mut g = c.benchmark_group("rowwise-f32");
+    g.sample_size(10).measurement_time(Duration::from_secs(2));
+    let x = random(300 * 2560, 7);
+    let (gm, bt) = (random(2560, 8), random(2560, 9));
+    g.bench_function("layer_norm-300x2560", |b| {
+        b.iter(|| {
+            let mut y = x.clone();
+            pool.install(|| layer_norm(&mut y, 2560, Some(&gm), Some(&bt), 1e-5))
+        })
+    });
+    let h = random(32 * 3072, 10);
+    g.bench_function("gelu-32x3072", |b| {
+        b.iter(|| {
+            let mut y = h.clone();
+            pool.install(|| gelu(&mut y))
+        })
+    });
+    let logits = random(5 * 50272, 11);
+    g.bench_function("log_softmax-5x50272", |b| {
+        b.iter(|| {
+            let mut y = logits.clone();
+            log_softmax(&mut y, 50272)
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_linear, bench_attention, bench_rowwise);
+criterion_main!(benches);

@@ -14,18 +14,14 @@ use std::time::Duration;
 
 use avblip_tensor::ThreadPool;
 use avblip_tensor::quant::{QMatrix, QuantScheme, matmul_q_with, selected_kernel};
-use criterion::{
-    BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main,
-};
+use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
 
 /// Uniform values in [-1, 1) from a 64-bit LCG: fast enough for 130 M weights.
 fn random(len: usize, seed: u64) -> Vec<f32> {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     (0..len)
         .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         })
         .collect()
@@ -37,10 +33,8 @@ fn random(len: usize, seed: u64) -> Vec<f32> {
 /// keeps everything.
 fn wanted(group: &str) -> bool {
     const GROUPS: [&str; 3] = ["decode", "prefill", "qformer"];
-    let filters: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| !a.starts_with('-') && GROUPS.iter().any(|g| a.contains(g)))
-        .collect();
+    let filters: Vec<String> =
+        std::env::args().skip(1).filter(|a| !a.starts_with('-') && GROUPS.iter().any(|g| a.contains(g))).collect();
     filters.is_empty() || filters.iter().any(|f| f.contains(group))
 }
 
@@ -74,23 +68,15 @@ fn bench_shape(
             s => QMatrix::quantize(&w, n, k, s).expect("quantize"),
         };
         let name = kernel.name(scheme);
-        println!(
-            "{group_name} {scheme} m={m} n={n} k={k}: kernel {name}, {} weight bytes",
-            q.weight_bytes()
-        );
+        println!("{group_name} {scheme} m={m} n={n} k={k}: kernel {name}, {} weight bytes", q.weight_bytes());
         group.throughput(if bytes_throughput {
             Throughput::Bytes(q.weight_bytes() as u64)
         } else {
             Throughput::Elements((2 * m * n * k) as u64)
         });
-        group.bench_function(
-            BenchmarkId::new(name, format!("{scheme}/{m}x{n}x{k}")),
-            |b| {
-                b.iter(|| {
-                    pool.install(|| matmul_q_with(kernel, black_box(&x), &q, None, &mut out, m))
-                })
-            },
-        );
+        group.bench_function(BenchmarkId::new(name, format!("{scheme}/{m}x{n}x{k}")), |b| {
+            b.iter(|| pool.install(|| matmul_q_with(kernel, black_box(&x), &q, None, &mut out, m)))
+        });
     }
     group.finish();
 }
