@@ -482,18 +482,18 @@ unsafe fn gemv_mx<const MX: usize>(
     // caller's `check_rows` bounds every weight/scale pointer to `n` rows and
     // guarantees the group rules each kernel relies on.
     match w {
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::F32(d) => {
-            for_row_blocks!(outs, MX, |r0, RR| unsafe { dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) })
-        }
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::F16(d) => {
-            for_row_blocks!(outs, MX, |r0, RR| unsafe { dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) })
-        }
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::BF16(d) => {
-            for_row_blocks!(outs, MX, |r0, RR| unsafe { dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) })
-        }
+        Rows::F32(d) => for_row_blocks!(outs, MX, |r0, RR| {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            unsafe { dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) }
+        }),
+        Rows::F16(d) => for_row_blocks!(outs, MX, |r0, RR| {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            unsafe { dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) }
+        }),
+        Rows::BF16(d) => for_row_blocks!(outs, MX, |r0, RR| {
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            unsafe { dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) }
+        }),
         Rows::I8(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             let v = unsafe { dot_rows::<I8s, RR, MX>(x, k, q.as_ptr().add(r0 * k)) };
