@@ -9,6 +9,8 @@
   kitchen           --out DIR [--seed 0] [--videos N] [--preset small|full] | --check | --out DIR --probe
                                                                  synthetic kitchen benchmark (avblip_tools/kitchen.py)
   train lm|stage2|sample|check-prefix ...                        training (avblip_tools/train.py; torchrun-ready)
+  convert-lavis     --checkpoint X.pth --opt DIR --out DIR2 | --self-test
+                                                                 LAVIS Blip2OPT -> HF Blip2 (avblip_tools/convert_lavis.py)
 
 A golden subcommand is a (name, default sub-directory of tests/fixtures, "module:function") entry in GOLDENS; the
 module is imported only when the subcommand runs, so a missing one does not break the others.
@@ -95,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
 
     _add_train_parser(commands)
 
+    from .convert_lavis import add_parser as _add_convert_lavis_parser
+
+    _add_convert_lavis_parser(commands)
+
     args = parser.parse_args(argv)
 
     if args.command == "golden":
@@ -126,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
                 print("golden all: incomplete, missing: " + ", ".join(missing), file=sys.stderr)
                 return 2
         return 0
+
+    if args.command == "convert-lavis":
+        from .convert_lavis import cli_main as _convert_lavis_main
+
+        return _convert_lavis_main(args)
 
     if args.command == "train":
         from .train import cli_main as _train_main
