@@ -167,8 +167,16 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         }
         d
     };
+    // Load = open + mmap + one 1-token forward: the mmap is lazy, so without the
+    // warm-up forward the page faults of first touch would be billed to prefill.
     let t0 = Instant::now();
     let (model, _ck) = OptModel::from_dir(&dir).with_context(|| format!("loading {}", dir.display()))?;
+    let mmap_s = t0.elapsed().as_secs_f64();
+    {
+        let warm = Prefix::from_ids(&model, &[2])?;
+        let mut c = model.new_cache(1, 1);
+        model.forward(&warm.embeds, 1, 1, &mut c, false, None)?;
+    }
     let load_s = t0.elapsed().as_secs_f64();
     let ids: Vec<u32> = (0..a.prompt_tokens.max(1)).map(|i| 100 + (i as u32 * 7919) % 40000).collect();
     // Prefill: one forward over the prompt.
@@ -196,7 +204,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         if scheme == QuantScheme::F32 { "faer-f32".to_string() } else { selected_kernel()?.name(scheme).to_string() };
     let report = json!({
         "shape": a.shape, "quant": scheme.name(), "kernel": kernel, "threads": rayon::current_num_threads(),
-        "load_s": load_s, "prefill_tokens": ids.len(), "prefill_s": prefill_s, "prefill_tok_s": ids.len() as f64 / prefill_s,
+        "load_s": load_s, "mmap_s": mmap_s, "prefill_tokens": ids.len(), "prefill_s": prefill_s, "prefill_tok_s": ids.len() as f64 / prefill_s,
         "decode_tokens": steps, "num_beams": a.num_beams, "decode_s": decode_s, "decode_tok_s": decode_tok_s,
         "weight_bytes_per_token": bytes, "decode_gb_s": bytes * decode_tok_s / 1e9,
         "peak_rss_bytes": peak_rss(),

@@ -4,14 +4,19 @@
 //! `out[i, h] = Σ_j softmax_j(scale · q[i,h]·k[j,h] + key_bias[j]) · v[j,h]`,
 //! over the keys `j` the mask allows. The softmax is computed in one pass over
 //! the keys (running max and sum, rescaling the accumulator when the max
-//! grows), so no `[Lq, Lk]` score matrix is ever built and K/V are read
-//! straight from the cache.
+//! grows, once per block of 64 keys), so no `[Lq, Lk]` score matrix is ever
+//! built and K/V are read straight from the cache.
 //!
 //! Layout: `q` is `[lq, heads·head_dim]`, `k` and `v` are `[lk, heads·head_dim]`
 //! (rows of the KV cache), `out` is `[lq, heads·head_dim]`, all row-major, head
 //! `h` occupying columns `h·head_dim .. (h+1)·head_dim`.
 
 use rayon::prelude::*;
+
+use crate::ops::exp_f32;
+
+/// Keys scored per block of the online softmax.
+const KEY_BLOCK: usize = 64;
 
 /// Which keys each query may see, and additive key biases.
 #[derive(Clone, Copy, Debug, Default)]
@@ -91,25 +96,35 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, ma
         let qi = &q[i * w + h * d..i * w + (h + 1) * d];
         let (mut m, mut l) = (f32::NEG_INFINITY, 0.0f32);
         o.fill(0.0);
-        for j in 0..dims.visible(&mask, i) {
-            let kj = &k[j * w + h * d..j * w + (h + 1) * d];
-            let vj = &v[j * w + h * d..j * w + (h + 1) * d];
-            let s = dot(qi, kj) * scale + mask.key_bias.map_or(0.0, |b| b[j]);
-            if s == f32::NEG_INFINITY {
-                continue; // an infinite mask: the key contributes exactly nothing
+        let n = dims.visible(&mask, i);
+        // Keys in blocks: scores of a block first, then one rescale per block
+        // and a vectorizable exp over the block (flash-attention style).
+        let mut scores = [0.0f32; KEY_BLOCK];
+        for j0 in (0..n).step_by(KEY_BLOCK) {
+            let nb = KEY_BLOCK.min(n - j0);
+            let sc = &mut scores[..nb];
+            for (t, sj) in sc.iter_mut().enumerate() {
+                let j = j0 + t;
+                *sj = dot(qi, &k[j * w + h * d..j * w + (h + 1) * d]) * scale + mask.key_bias.map_or(0.0, |b| b[j]);
             }
-            if s > m {
+            let bm = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            if bm == f32::NEG_INFINITY {
+                continue; // every key of the block is masked with -inf: they contribute nothing
+            }
+            if bm > m {
                 // New running max: rescale what was accumulated so far.
-                let c = (m - s).exp();
-                l = l * c + 1.0;
-                for (a, &x) in o.iter_mut().zip(vj) {
-                    *a = *a * c + x;
-                }
-                m = s;
-            } else {
-                let p = (s - m).exp();
+                let c = exp_f32(m - bm);
+                l *= c;
+                o.iter_mut().for_each(|a| *a *= c);
+                m = bm;
+            }
+            for sj in sc.iter_mut() {
+                *sj = exp_f32(*sj - m);
+            }
+            for (t, &p) in sc.iter().enumerate() {
+                let j = j0 + t;
                 l += p;
-                for (a, &x) in o.iter_mut().zip(vj) {
+                for (a, &x) in o.iter_mut().zip(&v[j * w + h * d..j * w + (h + 1) * d]) {
                     *a += p * x;
                 }
             }
