@@ -200,3 +200,18 @@ fn bad_context_spec_and_mismatched_model() {
     let m = String::from_utf8_lossy(&out.stdout);
     assert!(m.contains("long-context branch"), "{m}");
 }
+
+#[test]
+fn the_shipped_demo_plans_with_known_primitives() {
+    let out = avblip(&["plan", "--demo", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines = lines(&out);
+    let clips: Vec<_> = lines.iter().filter(|l| l.get("clip").is_some()).collect();
+    assert_eq!(clips.len(), 5);
+    let steps: Vec<&serde_json::Value> = clips.iter().flat_map(|c| c["actions"].as_array().unwrap().iter()).collect();
+    let known = steps.iter().filter(|s| s["known"] == true).count();
+    assert!(known * 10 >= steps.len() * 9, "only {known} of {} steps use the 12 primitives", steps.len());
+    assert!(clips.iter().all(|c| c["reference_actions"].is_string() && c["confirmation"].is_string()));
+    let scores = lines.last().unwrap();
+    assert!(scores["video_scores"]["actions_bleu2"].as_f64().unwrap() > 0.0, "{scores}");
+}
