@@ -10,8 +10,7 @@ use anyhow::{Context, Result, bail};
 use avblip_loader::Dtype;
 use avblip_model::OptModel;
 use avblip_model::generate::{GenerationConfig, Prefix, generate};
-use avblip_model::nn::{QUANT_KEY, SCALES_SUFFIX};
-use avblip_tensor::quant::{QMatrix, QuantScheme, selected_kernel};
+use avblip_tensor::quant::{QuantScheme, selected_kernel};
 use clap::Args;
 use safetensors::tensor::TensorView;
 use serde_json::json;
@@ -88,7 +87,7 @@ fn random_checkpoint(name: &str, scheme: QuantScheme, cache: &Path) -> Result<Pa
         "word_embed_proj_dim": h, "activation_function": "relu", "bos_token_id": 2, "eos_token_id": 2, "pad_token_id": 1});
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&config)?)?;
     let mut rng = Normal(0x5eed);
-    let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut tensors: Vec<crate::quantize::RawTensor> = Vec::new();
     let mut meta = HashMap::new();
     let mut add = |name: String, shape: Vec<usize>, matrix: bool, rng: &mut Normal, fill: Option<f32>| -> Result<()> {
         let n: usize = shape.iter().product();
@@ -98,22 +97,7 @@ fn random_checkpoint(name: &str, scheme: QuantScheme, cache: &Path) -> Result<Pa
             None => rng.fill(&mut v, 0.02),
         }
         if matrix && scheme != QuantScheme::F32 {
-            let q = QMatrix::quantize(&v, shape[0], shape[1], scheme)?;
-            let data = q.data_bytes();
-            let dt = match scheme.data_dtype() {
-                "F16" => Dtype::F16,
-                "BF16" => Dtype::BF16,
-                "I8" => Dtype::I8,
-                _ => Dtype::U8,
-            };
-            let elem = if matches!(dt, Dtype::F16 | Dtype::BF16) { 2 } else { 1 };
-            tensors.push((name.clone(), dt, vec![shape[0], data.len() / shape[0] / elem], data));
-            if let Some(sd) = scheme.scale_dtype() {
-                let s = q.scale_bytes();
-                let (dt, elem) = if sd == "F32" { (Dtype::F32, 4) } else { (Dtype::F16, 2) };
-                tensors.push((format!("{name}{SCALES_SUFFIX}"), dt, vec![shape[0], s.len() / shape[0] / elem], s));
-            }
-            meta.insert(format!("{QUANT_KEY}{name}"), scheme.name());
+            tensors.extend(crate::quantize::pack(&name, &v, shape[0], shape[1], scheme, &mut meta)?);
         } else {
             tensors.push((name, Dtype::F32, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect()));
         }

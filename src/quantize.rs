@@ -51,6 +51,38 @@ fn dtype_of(s: &str) -> Dtype {
     }
 }
 
+/// A tensor ready to serialize: name, dtype, shape, little-endian bytes.
+pub type RawTensor = (String, Dtype, Vec<usize>, Vec<u8>);
+
+/// Packs `w[n, k]` as `scheme` into the tensors stored for it (`{name}` data and,
+/// for int schemes, `{name}_scales`), and records its `quant:{name}` metadata.
+pub fn pack(
+    name: &str,
+    w: &[f32],
+    n: usize,
+    k: usize,
+    scheme: QuantScheme,
+    meta: &mut HashMap<String, String>,
+) -> Result<Vec<RawTensor>> {
+    let q =
+        QMatrix::quantize(w, n, k, scheme).with_context(|| format!("quantizing `{name}` [{n}, {k}] to {scheme}"))?;
+    let elem = |dt: &str| match dt {
+        "F32" => 4,
+        "F16" | "BF16" => 2,
+        _ => 1,
+    };
+    let data = q.data_bytes();
+    let cols = data.len() / n.max(1) / elem(scheme.data_dtype());
+    let mut out = vec![(name.to_string(), dtype_of(scheme.data_dtype()), vec![n, cols], data)];
+    if let Some(sd) = scheme.scale_dtype() {
+        let scales = q.scale_bytes();
+        let per_row = scales.len() / n.max(1) / elem(sd);
+        out.push((format!("{name}{SCALES_SUFFIX}"), dtype_of(sd), vec![n, per_row], scales));
+    }
+    meta.insert(format!("{QUANT_KEY}{name}"), scheme.name());
+    Ok(out)
+}
+
 pub fn run(a: &QuantizeArgs) -> Result<()> {
     let scheme = QuantScheme::parse(&a.to)?;
     if a.out.exists() && std::fs::read_dir(&a.out)?.next().is_some() {
@@ -68,7 +100,7 @@ pub fn run(a: &QuantizeArgs) -> Result<()> {
     }
     let mut names: Vec<&str> = ck.names().collect();
     names.sort();
-    let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut owned: Vec<RawTensor> = Vec::new();
     let mut meta: HashMap<String, String> = HashMap::new();
     let (mut before, mut after, mut packed, mut fallback) = (0usize, 0usize, 0usize, 0usize);
     for name in names {
@@ -88,19 +120,10 @@ pub fn run(a: &QuantizeArgs) -> Result<()> {
             fallback += 1;
             QuantScheme::Int8 { group: 0 }
         };
-        let q = QMatrix::quantize(w.as_slice(), n, k, s)
-            .with_context(|| format!("quantizing `{name}` [{n}, {k}] to {s}"))?;
-        let data = q.data_bytes();
-        let cols = data.len() / n.max(1) / if matches!(s, QuantScheme::F16 | QuantScheme::BF16) { 2 } else { 1 };
-        after += data.len();
-        owned.push((name.to_string(), dtype_of(s.data_dtype()), vec![n, cols], data));
-        if let Some(sd) = s.scale_dtype() {
-            let scales = q.scale_bytes();
-            after += scales.len();
-            let per_row = scales.len() / n.max(1) / if sd == "F32" { 4 } else { 2 };
-            owned.push((format!("{name}{SCALES_SUFFIX}"), dtype_of(sd), vec![n, per_row], scales));
+        for t in pack(name, w.as_slice(), n, k, s, &mut meta)? {
+            after += t.3.len();
+            owned.push(t);
         }
-        meta.insert(format!("{QUANT_KEY}{name}"), s.name());
         packed += 1;
     }
     meta.insert("avblip_quant".into(), scheme.name());
