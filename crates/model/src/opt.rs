@@ -11,7 +11,7 @@
 //! all with the same number of cached positions (what greedy and beam search
 //! need), against a preallocated [`KvCache`].
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
 use avblip_tensor::attention::{AttnDims, Mask, attention};
@@ -577,9 +577,4 @@ impl KvCache {
         }
         self.batch = origin.len();
     }
-}
-
-/// Where a model directory's files are, for error messages.
-pub fn config_path(dir: &Path) -> PathBuf {
-    dir.join("config.json")
 }
