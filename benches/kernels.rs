@@ -6,6 +6,9 @@
 //!
 //! `cargo bench --bench kernels` (2-thread pool, small sample sizes).
 
+mod common;
+use common::random;
+
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -14,16 +17,6 @@ use avblip_tensor::attention::{AttnDims, Mask, attention};
 use avblip_tensor::matmul::linear;
 use avblip_tensor::ops::{gelu, layer_norm, log_softmax};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-
-fn random(len: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..len)
-        .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
 
 fn bench_linear(c: &mut Criterion) {
     let pool = ThreadPool::new(2).unwrap();

@@ -9,23 +9,15 @@
 //! * `prefill` (OPT, `m = 64, 300`) and `qformer` (`m = 32`):
 //!   `Throughput::Elements(2·m·n·k)`, so "elem/s" reads as FLOP/s.
 
+mod common;
+use common::random;
+
 use std::hint::black_box;
 use std::time::Duration;
 
 use avblip_tensor::ThreadPool;
 use avblip_tensor::quant::{QMatrix, QuantScheme, matmul_q_with, selected_kernel};
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
-
-/// Uniform values in [-1, 1) from a 64-bit LCG: fast enough for 130 M weights.
-fn random(len: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..len)
-        .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
 
 /// Whether criterion's name filter can select `group`: a free argument that
 /// names one of our groups restricts the run to those groups, so the large
