@@ -94,8 +94,14 @@ struct ClipPlan {
     actions_text: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     actions: Option<Vec<Step>>,
+    /// The generated token ids (after the prefix's BOS, the stop token
+    /// included when reached), for exact comparison with a reference.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    actions_ids: Option<Vec<u32>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     confirmation: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    confirmation_ids: Option<Vec<u32>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     reference_actions: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -129,7 +135,7 @@ struct Job<'a> {
     task: Task,
 }
 
-/// Generates one task's text for clip `c`.
+/// Generates one task's text (and its token ids) for clip `c`.
 fn run_task(
     job: &Job<'_>,
     video: &VideoFeatures,
@@ -137,7 +143,7 @@ fn run_task(
     c: usize,
     a: &PlanArgs,
     warnings: &mut Vec<String>,
-) -> Result<String> {
+) -> Result<(String, Vec<u32>)> {
     let model = job.model;
     let (prefix, _stages, w) = model.prefix(video, sidecar, c, job.spec, job.sources, job.task)?;
     warnings.extend(w);
@@ -152,7 +158,7 @@ fn run_task(
         ..Default::default()
     };
     let out = generate(&model.opt, &prefix, &cfg, false)?;
-    Ok(model.tokenizer.decode(&out.ids, true).trim().to_string())
+    Ok((model.tokenizer.decode(&out.ids, true).trim().to_string(), out.ids))
 }
 
 pub fn run(a: &PlanArgs) -> Result<()> {
@@ -236,7 +242,9 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             segment: ann.and_then(|x| x.segment),
             actions_text: None,
             actions: None,
+            actions_ids: None,
             confirmation: None,
+            confirmation_ids: None,
             reference_actions: ann.filter(|_| a.score).and_then(|x| x.actions.clone()),
             reference_confirmation: ann.filter(|_| a.score).and_then(|x| x.sentence.clone()),
             warnings: Vec::new(),
@@ -250,10 +258,12 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             Ok((acts, conf))
         });
         match result {
-            Ok((acts, conf)) => {
+            Ok(((acts, act_ids), (conf, conf_ids))) => {
                 plan.actions = Some(parse_actions(&acts));
                 plan.actions_text = Some(acts);
+                plan.actions_ids = Some(act_ids);
                 plan.confirmation = Some(conf);
+                plan.confirmation_ids = Some(conf_ids);
             }
             Err(e) => {
                 failed += 1;

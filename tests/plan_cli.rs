@@ -214,4 +214,21 @@ fn the_shipped_demo_plans_with_known_primitives() {
     assert!(clips.iter().all(|c| c["reference_actions"].is_string() && c["confirmation"].is_string()));
     let scores = lines.last().unwrap();
     assert!(scores["video_scores"]["actions_bleu2"].as_f64().unwrap() > 0.0, "{scores}");
+
+    // The shipped int8 models give the PyTorch reference's tokens (the reference
+    // runs on the same dequantized weights: weights-tools/golden demo).
+    let reference: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("demo/reference.json")).unwrap()).unwrap();
+    assert_eq!(reference["num_beams"], 5, "the demo golden must use plan's default beams");
+    assert_eq!(reference["max_new_tokens"], 30, "the demo golden must use plan's default length");
+    let want = reference["clips"].as_array().unwrap();
+    assert_eq!(want.len(), clips.len());
+    for (got, want) in clips.iter().zip(want) {
+        for key in ["actions_ids", "confirmation_ids"] {
+            assert!(want[key].as_array().is_some_and(|a| !a.is_empty()), "golden clip {} has no {key}", want["clip"]);
+            assert_eq!(got[key], want[key], "clip {} {key}: engine vs reference", want["clip"]);
+        }
+        assert_eq!(got["actions_text"], want["actions"]);
+        assert_eq!(got["confirmation"], want["confirmation"]);
+    }
 }

@@ -49,7 +49,7 @@ else
     echo "SKIP [tokenizer]: avblip_tools/golden_tokenizer.py does not exist yet"
 fi
 
-for name in avblip blip2; do
+for name in avblip blip2 demo; do
     if [ -f "$here/avblip_tools/golden_$name.py" ]; then
         "$here/golden" "$name" --out "$tmp/$name"
         compare "$name" strict

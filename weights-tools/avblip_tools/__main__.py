@@ -4,6 +4,7 @@
   golden tokenizer  [--out DIR]                                  tokenizer goldens (tests/fixtures/tokenizer)
   golden avblip     [--out DIR] [--only NAME]                    tiny AVBLIP models + videos + goldens (tests/fixtures/avblip)
   golden blip2      [--out DIR]                                  tiny BLIP-2 checkpoints + goldens (tests/fixtures/blip2)
+  golden demo       [--out DIR]                                  reference tokens of the shipped demo (tests/fixtures/demo)
   golden all        [--out-root DIR]                             every golden, into DIR/<name>
   scan-seeds opt    --model NAME --from A --to B                 margin check of candidate seeds, writes nothing
   kitchen           --out DIR [--seed 0] [--videos N] [--preset small|full] | --check | --out DIR --probe
@@ -32,6 +33,7 @@ GOLDENS: dict[str, tuple[str, str]] = {
     "tokenizer": ("tokenizer", "avblip_tools.golden_tokenizer:write_tokenizer_goldens"),
     "avblip": ("avblip", "avblip_tools.golden_avblip:write_avblip_goldens"),
     "blip2": ("blip2", "avblip_tools.golden_blip2:write_blip2_goldens"),
+    "demo": ("demo", "avblip_tools.golden_demo:write_demo_goldens"),
 }
 
 
@@ -76,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         p = golden_sub.add_parser(_name, help=_help)
         p.add_argument("--out", type=Path, default=FIXTURES_DIR / GOLDENS[_name][0])
         p.add_argument("--only", action="append", help="model name; repeatable (avblip only)")
+    p = golden_sub.add_parser("demo", help="reference tokens of the shipped demo models on the demo video")
+    p.add_argument("--out", type=Path, default=FIXTURES_DIR / GOLDENS["demo"][0])
     p = golden_sub.add_parser("all", help="every golden, into OUT_ROOT/<name>")
     p.add_argument("--out-root", type=Path, default=FIXTURES_DIR)
 
@@ -114,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"golden tokenizer: module {e.name} does not exist yet", file=sys.stderr)
                     return 2
                 raise
+        elif args.what == "demo":
+            _run_golden("demo", args.out)
         elif args.what in ("avblip", "blip2"):
             kw = {"only": args.only} if args.what == "avblip" and args.only else {}
             _run_golden(args.what, args.out, **kw)

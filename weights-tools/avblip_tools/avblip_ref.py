@@ -142,6 +142,21 @@ def spec_key(text: str) -> str:
 # features / sidecars
 
 
+def dequantize(path: Path, name: str, scheme: str, q: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """The f32 matrix of an `avblip quantize` int8 tensor (docs/avblip-format.md), computed as the engine does:
+    `q as f32 * scale` with one f32 rounding, per output row (`int8`, scales [n, 1] f32) or per group of g
+    inputs (`int8-gG`, scales [n, k/g] f16). int4 packing is not read here."""
+    if not scheme.startswith("int8") or q.dtype != torch.int8:
+        raise ValueError(f"{path}: tensor {name}: scheme {scheme!r} ({q.dtype}) is not supported by the reference "
+                         f"loader (int8 and int8-gG are)")
+    n, k = q.shape
+    groups = scales.shape[1]
+    if scales.shape[0] != n or k % groups:
+        raise ValueError(f"{path}: {name}_scales has shape {list(scales.shape)} for a [{n}, {k}] matrix")
+    s = scales.to(torch.float32).repeat_interleave(k // groups, dim=1)
+    return q.to(torch.float32) * s
+
+
 def load_features(path: Path) -> list[dict]:
     """Feature file -> list (per clip) of {"video", "image", "audio"?, "subtitle"?} f32 tensors."""
     from safetensors import safe_open
@@ -450,8 +465,13 @@ class AvblipModel(nn.Module):
         sd = {}
         for fp in files:
             with safe_open(str(fp), "pt") as f:
+                quant = {k[len("quant:"):]: v for k, v in (f.metadata() or {}).items() if k.startswith("quant:")}
                 for k in f.keys():
-                    sd[k] = f.get_tensor(k).to(torch.float32)
+                    if k.endswith("_scales") and k[: -len("_scales")] in quant:
+                        continue
+                    t = f.get_tensor(k)
+                    sd[k] = dequantize(fp, k, quant[k], t, f.get_tensor(k + "_scales")) if k in quant \
+                        else t.to(torch.float32)
         want = set(model.state_dict())
         got = set(sd)
         lm = "language_model.lm_head.weight"
