@@ -10,13 +10,13 @@ use avblip_model::avblip::{AvblipModel, Task, TextSource};
 use avblip_model::context::ContextSpec;
 use avblip_model::features::{Sidecar, VideoFeatures};
 use avblip_model::generate::{GenerationConfig, generate};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use serde::Serialize;
 
 #[derive(Args)]
 pub struct PlanArgs {
-    /// Model directory that generates action sequences.
-    #[arg(long, value_name = "DIR", requires = "confirm_model", conflicts_with = "model")]
+    /// Model directory that generates action sequences (with --confirm-model, or alone with --task actions).
+    #[arg(long, value_name = "DIR", conflicts_with = "model")]
     pub actions_model: Option<PathBuf>,
     /// Model directory that generates confirmation sentences.
     #[arg(long, value_name = "DIR", requires = "actions_model")]
@@ -52,6 +52,20 @@ pub struct PlanArgs {
     /// Plan the shipped demo video with the shipped int8 models (demo/), with references and scores.
     #[arg(long)]
     pub demo: bool,
+    /// What to generate per clip: both outputs, or only the action sequence or the confirmation.
+    #[arg(long, value_enum, default_value_t = Tasks::Both)]
+    pub task: Tasks,
+}
+
+/// `--task`: which outputs `plan` generates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Tasks {
+    /// The action sequence and the confirmation sentence.
+    Both,
+    /// Only the micro-step action sequence.
+    Actions,
+    /// Only the confirmation sentence.
+    Confirmation,
 }
 
 /// The shipped demo: models and a held-out video (see demo/README.md).
@@ -81,6 +95,7 @@ fn apply_demo(a: &PlanArgs) -> Result<PlanArgs> {
         json: a.json,
         score: true,
         demo: false,
+        task: a.task,
     })
 }
 
@@ -106,6 +121,8 @@ struct ClipPlan {
     reference_actions: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     reference_confirmation: Option<String>,
+    /// Wall time of this clip's generation (prefix and decoding, both tasks).
+    seconds: f64,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     warnings: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -175,13 +192,19 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             AvblipModel::from_dir(am).with_context(|| format!("loading actions model {}", am.display()))?,
             Some(AvblipModel::from_dir(cm).with_context(|| format!("loading confirmation model {}", cm.display()))?),
         ),
-        _ => bail!("give --actions-model A --confirm-model C, or --model M (a multitask model)"),
+        (None, Some(am), None) if a.task == Tasks::Actions => {
+            (AvblipModel::from_dir(am).with_context(|| format!("loading actions model {}", am.display()))?, None)
+        }
+        _ => bail!(
+            "give --actions-model A --confirm-model C, --model M (a multitask model), or --actions-model A --task actions"
+        ),
     };
     let confirm = confirm_model.as_ref().unwrap_or(&actions_model);
-    if !actions_model.supports(Task::Actions) {
+    let (want_actions, want_confirm) = (a.task != Tasks::Confirmation, a.task != Tasks::Actions);
+    if want_actions && !actions_model.supports(Task::Actions) {
         bail!("the actions model was trained for `{}`", actions_model.config.task);
     }
-    if !confirm.supports(Task::Confirmation) {
+    if want_confirm && !confirm.supports(Task::Confirmation) {
         bail!("the confirmation model was trained for `{}`", confirm.config.task);
     }
     let sidecar = match &a.text {
@@ -247,23 +270,33 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             confirmation_ids: None,
             reference_actions: ann.filter(|_| a.score).and_then(|x| x.actions.clone()),
             reference_confirmation: ann.filter(|_| a.score).and_then(|x| x.sentence.clone()),
+            seconds: 0.0,
             warnings: Vec::new(),
             error: None,
         };
         let sc = sidecar.as_ref();
         let act_job = Job { model: &actions_model, spec: &specs[0], sources: &sources[0], task: Task::Actions };
         let conf_job = Job { model: confirm, spec: &specs[1], sources: &sources[1], task: Task::Confirmation };
-        let result = run_task(&act_job, &video, sc, c, a, &mut plan.warnings).and_then(|acts| {
-            let conf = run_task(&conf_job, &video, sc, c, a, &mut plan.warnings)?;
-            Ok((acts, conf))
-        });
+        let t0 = std::time::Instant::now();
+        let result = (|| {
+            let acts =
+                if want_actions { Some(run_task(&act_job, &video, sc, c, a, &mut plan.warnings)?) } else { None };
+            let conf =
+                if want_confirm { Some(run_task(&conf_job, &video, sc, c, a, &mut plan.warnings)?) } else { None };
+            anyhow::Ok((acts, conf))
+        })();
+        plan.seconds = t0.elapsed().as_secs_f64();
         match result {
-            Ok(((acts, act_ids), (conf, conf_ids))) => {
-                plan.actions = Some(parse_actions(&acts));
-                plan.actions_text = Some(acts);
-                plan.actions_ids = Some(act_ids);
-                plan.confirmation = Some(conf);
-                plan.confirmation_ids = Some(conf_ids);
+            Ok((acts, conf)) => {
+                if let Some((acts, ids)) = acts {
+                    plan.actions = Some(parse_actions(&acts));
+                    plan.actions_text = Some(acts);
+                    plan.actions_ids = Some(ids);
+                }
+                if let Some((conf, ids)) = conf {
+                    plan.confirmation = Some(conf);
+                    plan.confirmation_ids = Some(ids);
+                }
             }
             Err(e) => {
                 failed += 1;

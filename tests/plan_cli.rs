@@ -230,5 +230,16 @@ fn the_shipped_demo_plans_with_known_primitives() {
         }
         assert_eq!(got["actions_text"], want["actions"]);
         assert_eq!(got["confirmation"], want["confirmation"]);
+        assert!(got["seconds"].as_f64().is_some_and(|t| t > 0.0), "{got}");
+    }
+
+    // --task actions: the same action tokens, no confirmation generated.
+    let out = avblip(&["plan", "--demo", "--json", "--task", "actions"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let only: Vec<_> = self::lines(&out).into_iter().filter(|l| l.get("clip").is_some()).collect();
+    assert_eq!(only.len(), want.len());
+    for (got, want) in only.iter().zip(want) {
+        assert_eq!(got["actions_ids"], want["actions_ids"]);
+        assert!(got.get("confirmation").is_none() && got.get("confirmation_ids").is_none(), "{got}");
     }
 }
