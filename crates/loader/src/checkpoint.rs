@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use avblip_tensor::{Buffer, ByteSource, Bytes};
 use half::{bf16, f16};
-use memmap2::Mmap;
+use memmap2::{Mmap, MmapOptions};
 
 use crate::LoadError;
 
@@ -42,7 +42,10 @@ impl SafetensorsFile {
     pub fn open(path: &Path) -> Result<Self, LoadError> {
         let file = File::open(path).map_err(|e| LoadError::io(path, e))?;
         // SAFETY: see the crate docs: the file must not change while mapped.
-        let map = unsafe { Mmap::map(&file) }.map_err(|e| LoadError::io(path, e))?;
+        // `populate` (MAP_POPULATE on Linux, as llama.cpp maps models) builds the
+        // page tables up front: one sequential kernel pass instead of one page
+        // fault per 4 KiB page during the first forward.
+        let map = unsafe { MmapOptions::new().populate().map(&file) }.map_err(|e| LoadError::io(path, e))?;
         let corrupt = |msg: String| LoadError::Corrupt { path: path.to_path_buf(), msg };
         let len = map.len() as u64;
         if len < 8 {
