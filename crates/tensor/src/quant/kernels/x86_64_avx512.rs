@@ -434,24 +434,38 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
     out
 }
 
-/// Activation rows handled together (weights widened once for both).
-const MX_MAX: usize = 2;
+/// Activation rows handled together, at most: weights are widened once per
+/// group of rows. Five covers the default beam count in one pass over the
+/// weights (a beam step then costs the FMAs, not the widening, five times).
+const MX_MAX: usize = 6;
+
+/// Weight rows per block for `mx` activation rows: the `2·mx·rb`
+/// accumulators, `2·mx` activation vectors and two weight vectors of
+/// [`dot_rows`] must fit in the 32 vector registers. Every row's arithmetic
+/// is the same whatever the block (each row has its own accumulators), so
+/// results do not depend on `m` or on how rows are grouped.
+const fn block_rows(mx: usize) -> usize {
+    match mx {
+        0..=2 => R,
+        _ => 2,
+    }
+}
 
 /// For the `MX` output rows `outs`, runs `$body` (which yields
-/// `[[f32; RR]; MX]` for weight rows `r0..r0+RR`) on blocks of `R` rows,
+/// `[[f32; RR]; MX]` for weight rows `r0..r0+RR`) on blocks of `$rb` rows,
 /// then of 1 row.
 macro_rules! for_row_blocks {
-    ($outs:expr, $mx:ident, |$r0:ident, $rr:ident| $body:expr) => {{
+    ($outs:expr, $mx:ident, $rb:expr, |$r0:ident, $rr:ident| $body:expr) => {{
         let outs: &mut [&mut [f32]; $mx] = $outs;
         let n = outs[0].len();
         let mut $r0 = 0;
-        while $r0 + R <= n {
-            const $rr: usize = R;
-            let v: [[f32; R]; $mx] = $body;
+        while $r0 + $rb <= n {
+            const $rr: usize = $rb;
+            let v: [[f32; $rr]; $mx] = $body;
             for i in 0..$mx {
-                outs[i][$r0..$r0 + R].copy_from_slice(&v[i]);
+                outs[i][$r0..$r0 + $rr].copy_from_slice(&v[i]);
             }
-            $r0 += R;
+            $r0 += $rr;
         }
         while $r0 < n {
             const $rr: usize = 1;
@@ -460,6 +474,48 @@ macro_rules! for_row_blocks {
                 outs[i][$r0] = v[i][0];
             }
             $r0 += 1;
+        }
+    }};
+}
+
+/// The per-format kernels over the rows of `$w`, in blocks of `$rb` rows.
+macro_rules! gemv_rows {
+    ($w:expr, $x:expr, $k:expr, $sf:expr, $outs:expr, $mx:ident, $rb:expr) => {{
+        let (x, k, sf) = ($x, $k, $sf);
+        // SAFETY (every call below): the caller's `_isa` proves the target
+        // features; its `check_rows` bounds every weight/scale pointer to `n`
+        // rows and guarantees the group rules each kernel relies on.
+        match $w {
+            Rows::F32(d) => for_row_blocks!($outs, $mx, $rb, |r0, RR| {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                unsafe { dot_rows::<F32s, RR, $mx>(x, k, d.as_ptr().add(r0 * k)) }
+            }),
+            Rows::F16(d) => for_row_blocks!($outs, $mx, $rb, |r0, RR| {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                unsafe { dot_rows::<F16s, RR, $mx>(x, k, d.as_ptr().add(r0 * k)) }
+            }),
+            Rows::BF16(d) => for_row_blocks!($outs, $mx, $rb, |r0, RR| {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                unsafe { dot_rows::<BF16s, RR, $mx>(x, k, d.as_ptr().add(r0 * k)) }
+            }),
+            Rows::I8(q, s) => for_row_blocks!($outs, $mx, $rb, |r0, RR| {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                let v = unsafe { dot_rows::<I8s, RR, $mx>(x, k, q.as_ptr().add(r0 * k)) };
+                v.map(|vi| core::array::from_fn(|r| vi[r] * s[r0 + r]))
+            }),
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::I8G(q, _, g) => for_row_blocks!($outs, $mx, $rb, |r0, RR| unsafe {
+                dot_rows_i8g::<RR, $mx>(x, k, g, q.as_ptr().add(r0 * k), sf.as_ptr().add(r0 * (k / g)))
+            }),
+            Rows::I4(q, s) => for_row_blocks!($outs, $mx, $rb, |r0, RR| {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                let v = unsafe { dot_rows_i4::<RR, $mx>(x, k, q.as_ptr().add(r0 * k / 2)) };
+                v.map(|vi| core::array::from_fn(|r| vi[r] * s[r0 + r]))
+            }),
+            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            Rows::I4G(q, _, g) => for_row_blocks!($outs, $mx, $rb, |r0, RR| unsafe {
+                dot_rows_i4g::<RR, $mx>(x, k, g, q.as_ptr().add(r0 * k / 2), sf.as_ptr().add(r0 * (k / g)))
+            }),
         }
     }};
 }
@@ -478,40 +534,11 @@ unsafe fn gemv_mx<const MX: usize>(
     sf: &[f32],
     outs: &mut [&mut [f32]; MX],
 ) {
-    // SAFETY (every call below): `_isa` proves the target features; the
-    // caller's `check_rows` bounds every weight/scale pointer to `n` rows and
-    // guarantees the group rules each kernel relies on.
-    match w {
-        Rows::F32(d) => for_row_blocks!(outs, MX, |r0, RR| {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            unsafe { dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) }
-        }),
-        Rows::F16(d) => for_row_blocks!(outs, MX, |r0, RR| {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            unsafe { dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) }
-        }),
-        Rows::BF16(d) => for_row_blocks!(outs, MX, |r0, RR| {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            unsafe { dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)) }
-        }),
-        Rows::I8(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            let v = unsafe { dot_rows::<I8s, RR, MX>(x, k, q.as_ptr().add(r0 * k)) };
-            v.map(|vi| core::array::from_fn(|r| vi[r] * s[r0 + r]))
-        }),
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::I8G(q, _, g) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows_i8g::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k), sf.as_ptr().add(r0 * (k / g)))
-        }),
-        Rows::I4(q, s) => for_row_blocks!(outs, MX, |r0, RR| {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            let v = unsafe { dot_rows_i4::<RR, MX>(x, k, q.as_ptr().add(r0 * k / 2)) };
-            v.map(|vi| core::array::from_fn(|r| vi[r] * s[r0 + r]))
-        }),
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        Rows::I4G(q, _, g) => for_row_blocks!(outs, MX, |r0, RR| unsafe {
-            dot_rows_i4g::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k / 2), sf.as_ptr().add(r0 * (k / g)))
-        }),
+    // `block_rows(MX)` as literals: a const item cannot name the generic `MX`.
+    match block_rows(MX) {
+        R => gemv_rows!(w, x, k, sf, outs, MX, R),
+        2 => gemv_rows!(w, x, k, sf, outs, MX, 2),
+        _ => gemv_rows!(w, x, k, sf, outs, MX, 1),
     }
 }
 
@@ -530,7 +557,6 @@ pub(super) fn gemv(isa: Avx512Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [
     assert!(x.len() >= m * k, "gemv: x has {} values for {m} rows of k = {k}", x.len());
     assert!(out.iter().all(|o| o.len() == n), "gemv: output rows differ in length");
     super::check_rows(k, w, n);
-    let xp = |i: usize| x[i * k..].as_ptr();
     // Group scales as f32, once per call (F16C, via `half`): the kernels
     // then broadcast them straight from memory, which costs no ALU uops
     // (an f16 broadcast + convert per group costs int4-g32 about 30%).
@@ -544,19 +570,43 @@ pub(super) fn gemv(isa: Avx512Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [
         let sf: &[f32] = sf;
         let mut i = 0;
         while i < m {
-            if i + MX_MAX <= m {
-                let [o0, o1] = &mut out[i..i + 2] else { unreachable!() };
-                // SAFETY: rows i, i+1 of x hold k values each; output
-                // lengths, `check_rows` and the f32 scales checked above.
-                unsafe { gemv_mx::<2>(isa, [xp(i), xp(i + 1)], k, w, sf, &mut [&mut **o0, &mut **o1]) };
-                i += 2;
-            } else {
-                // SAFETY: as above, for row i.
-                unsafe { gemv_mx::<1>(isa, [xp(i)], k, w, sf, &mut [&mut *out[i]]) };
-                i += 1;
+            let mx = (m - i).min(MX_MAX);
+            // SAFETY: rows i..i+mx of x hold k values each; output lengths,
+            // `check_rows` and the f32 scales checked above.
+            unsafe {
+                match mx {
+                    1 => gemv_group::<1>(isa, &x[i * k..], k, w, sf, &mut out[i..i + mx]),
+                    2 => gemv_group::<2>(isa, &x[i * k..], k, w, sf, &mut out[i..i + mx]),
+                    3 => gemv_group::<3>(isa, &x[i * k..], k, w, sf, &mut out[i..i + mx]),
+                    4 => gemv_group::<4>(isa, &x[i * k..], k, w, sf, &mut out[i..i + mx]),
+                    5 => gemv_group::<5>(isa, &x[i * k..], k, w, sf, &mut out[i..i + mx]),
+                    _ => gemv_group::<MX_MAX>(isa, &x[i * k..], k, w, sf, &mut out[i..i + mx]),
+                }
             }
+            i += mx;
         }
     });
+}
+
+/// [`gemv_mx`] for the first `MX` rows of `x` into `out` (`MX` rows).
+///
+/// # Safety
+/// As [`gemv_mx`]: `x` holds `MX` rows of `k` values, `out.len() == MX`.
+unsafe fn gemv_group<const MX: usize>(
+    isa: Avx512Isa,
+    x: &[f32],
+    k: usize,
+    w: Rows<'_>,
+    sf: &[f32],
+    out: &mut [&mut [f32]],
+) {
+    let xs: [*const f32; MX] = core::array::from_fn(|i| x[i * k..].as_ptr());
+    let mut outs: [&mut [f32]; MX] = {
+        let mut it = out.iter_mut();
+        core::array::from_fn(|_| &mut **it.next().expect("MX rows"))
+    };
+    // SAFETY: forwarded from the caller.
+    unsafe { gemv_mx::<MX>(isa, xs, k, w, sf, &mut outs) }
 }
 
 thread_local! {

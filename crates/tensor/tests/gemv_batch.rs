@@ -1,0 +1,73 @@
+//! Batch invariance of the decode GEMV: row `i` of an `m`-row product
+//! (`m <= GEMV_MAX_M`, e.g. `m` beams) is bit-identical to the product of
+//! row `i` alone, for every kernel this host supports and every weight
+//! format. The AVX-512 kernel groups up to six activation rows per pass over
+//! the weights (and changes its weight-row blocking with the group size);
+//! this pins that grouping to be invisible in the results, so a beam's
+//! scores never depend on how many other beams are alive.
+
+use avblip_tensor::quant::{GEMV_MAX_M, Kernel, QMatrix, QuantScheme, available_kernels, matmul_q_with};
+
+/// xorshift64* values in [-1, 1).
+fn values(seed: u64, len: usize) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..len)
+        .map(|_| {
+            s ^= s >> 12;
+            s ^= s << 25;
+            s ^= s >> 27;
+            ((s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+        })
+        .collect()
+}
+
+#[test]
+fn rows_do_not_depend_on_the_batch() {
+    let schemes = [
+        QuantScheme::F32,
+        QuantScheme::F16,
+        QuantScheme::BF16,
+        QuantScheme::Int8 { group: 0 },
+        QuantScheme::Int8 { group: 32 },
+        QuantScheme::Int4 { group: 0 },
+        QuantScheme::Int4 { group: 32 },
+    ];
+    // n not a multiple of the row blocks (1, 2, 4); k with and without tails.
+    let shapes = [(37usize, 64usize), (13, 96), (70, 320), (9, 2560)];
+    let mut checked = 0;
+    for kind in available_kernels() {
+        let kernel = Kernel::new(kind).expect("available");
+        for scheme in schemes {
+            for (si, &(n, k)) in shapes.iter().enumerate() {
+                if scheme.validate(k).is_err() {
+                    continue;
+                }
+                let w = QMatrix::quantize(&values(si as u64, n * k), n, k, scheme).unwrap();
+                let bias = values(100 + si as u64, n);
+                let x = values(200 + si as u64, GEMV_MAX_M * k);
+                let single: Vec<Vec<f32>> = (0..GEMV_MAX_M)
+                    .map(|i| {
+                        let mut y = vec![0.0; n];
+                        matmul_q_with(kernel, &x[i * k..(i + 1) * k], &w, Some(&bias), &mut y, 1);
+                        y
+                    })
+                    .collect();
+                for m in 2..=GEMV_MAX_M {
+                    let mut y = vec![0.0; m * n];
+                    matmul_q_with(kernel, &x[..m * k], &w, Some(&bias), &mut y, m);
+                    for (i, want) in single.iter().take(m).enumerate() {
+                        let got = &y[i * n..(i + 1) * n];
+                        assert!(
+                            got.iter().zip(want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{} {scheme} n={n} k={k}: row {i} of m={m} differs from the row alone",
+                            kernel.name(scheme)
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert!(checked > 0);
+    println!("{checked} batched products checked bit for bit");
+}
