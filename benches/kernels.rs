@@ -99,59 +99,75 @@ fn bench_rowwise(c: &mut Criterion) {
 /// layer) over one 100-frame clip of 1024-d features, with random weights.
 fn bench_qformer(c: &mut Criterion) {
     use avblip_loader::{Checkpoint, VarBuilder};
+    use avblip_model::nn::{QUANT_KEY, SCALES_SUFFIX};
     use avblip_model::qformer::{QFormer, QFormerConfig};
+    use avblip_tensor::quant::{QMatrix, QuantScheme};
+    use safetensors::Dtype;
     let cfg: QFormerConfig = serde_json::from_value(serde_json::json!({"encoder_hidden_size": 1024})).unwrap();
     let (h, f, e) = (cfg.hidden_size, cfg.intermediate_size, cfg.encoder_hidden_size);
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    let mut add = |name: String, shape: Vec<usize>, seed: u64| {
-        let n: usize = shape.iter().product();
-        let v: Vec<f32> = random(n, seed).iter().map(|x| x * 0.05).collect();
-        tensors.push((name, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect()));
-    };
-    add("layernorm.weight".into(), vec![h], 1);
-    add("layernorm.bias".into(), vec![h], 2);
-    for i in 0..cfg.num_hidden_layers {
-        let l = format!("encoder.layer.{i}");
-        let mut blocks = vec![("attention", h)];
-        if i % cfg.cross_attention_frequency == 0 {
-            blocks.push(("crossattention", e));
-        }
-        for (b, kv) in blocks {
-            for (p, inp) in [("query", h), ("key", kv), ("value", kv)] {
-                add(format!("{l}.{b}.attention.{p}.weight"), vec![h, inp], 3);
-                add(format!("{l}.{b}.attention.{p}.bias"), vec![h], 4);
+    // f32 weights as stored by transformers, and the same quantized to int8 per
+    // channel as `avblip quantize --to int8` stores them (packed data,
+    // `{name}_scales`, `quant:{name}` metadata).
+    for scheme in [QuantScheme::F32, QuantScheme::Int8 { group: 0 }] {
+        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut meta = std::collections::HashMap::new();
+        let mut add = |name: String, shape: Vec<usize>, seed: u64| {
+            let n: usize = shape.iter().product();
+            let v: Vec<f32> = random(n, seed).iter().map(|x| x * 0.05).collect();
+            if shape.len() == 2 && scheme != QuantScheme::F32 {
+                let q = QMatrix::quantize(&v, shape[0], shape[1], scheme).unwrap();
+                tensors.push((name.clone(), Dtype::I8, shape.clone(), q.data_bytes()));
+                tensors.push((format!("{name}{SCALES_SUFFIX}"), Dtype::F32, vec![shape[0], 1], q.scale_bytes()));
+                meta.insert(format!("{QUANT_KEY}{name}"), scheme.name());
+            } else {
+                tensors.push((name, Dtype::F32, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect()));
             }
-            add(format!("{l}.{b}.output.dense.weight"), vec![h, h], 5);
-            add(format!("{l}.{b}.output.dense.bias"), vec![h], 6);
-            add(format!("{l}.{b}.output.LayerNorm.weight"), vec![h], 7);
-            add(format!("{l}.{b}.output.LayerNorm.bias"), vec![h], 8);
+        };
+        add("layernorm.weight".into(), vec![h], 1);
+        add("layernorm.bias".into(), vec![h], 2);
+        for i in 0..cfg.num_hidden_layers {
+            let l = format!("encoder.layer.{i}");
+            let mut blocks = vec![("attention", h)];
+            if i % cfg.cross_attention_frequency == 0 {
+                blocks.push(("crossattention", e));
+            }
+            for (b, kv) in blocks {
+                for (p, inp) in [("query", h), ("key", kv), ("value", kv)] {
+                    add(format!("{l}.{b}.attention.{p}.weight"), vec![h, inp], 3);
+                    add(format!("{l}.{b}.attention.{p}.bias"), vec![h], 4);
+                }
+                add(format!("{l}.{b}.output.dense.weight"), vec![h, h], 5);
+                add(format!("{l}.{b}.output.dense.bias"), vec![h], 6);
+                add(format!("{l}.{b}.output.LayerNorm.weight"), vec![h], 7);
+                add(format!("{l}.{b}.output.LayerNorm.bias"), vec![h], 8);
+            }
+            add(format!("{l}.intermediate_query.dense.weight"), vec![f, h], 9);
+            add(format!("{l}.intermediate_query.dense.bias"), vec![f], 10);
+            add(format!("{l}.output_query.dense.weight"), vec![h, f], 11);
+            add(format!("{l}.output_query.dense.bias"), vec![h], 12);
+            add(format!("{l}.output_query.LayerNorm.weight"), vec![h], 13);
+            add(format!("{l}.output_query.LayerNorm.bias"), vec![h], 14);
         }
-        add(format!("{l}.intermediate_query.dense.weight"), vec![f, h], 9);
-        add(format!("{l}.intermediate_query.dense.bias"), vec![f], 10);
-        add(format!("{l}.output_query.dense.weight"), vec![h, f], 11);
-        add(format!("{l}.output_query.dense.bias"), vec![h], 12);
-        add(format!("{l}.output_query.LayerNorm.weight"), vec![h], 13);
-        add(format!("{l}.output_query.LayerNorm.bias"), vec![h], 14);
+        let path =
+            std::env::temp_dir().join(format!("avblip-bench-qformer-{}-{scheme}.safetensors", std::process::id()));
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+            .iter()
+            .map(|(n, dt, sh, b)| (n.clone(), safetensors::tensor::TensorView::new(*dt, sh.clone(), b).unwrap()))
+            .collect();
+        safetensors::serialize_to_file(views, Some(meta), &path).unwrap();
+        let ck = Checkpoint::open(&path).unwrap();
+        let qf = QFormer::load(cfg.clone(), &VarBuilder::new(&ck, "")).unwrap();
+        let (queries, frames) = (random(32 * h, 20), random(100 * e, 21));
+        let pool = ThreadPool::new(2).unwrap();
+        let kernel = avblip_tensor::quant::selected_kernel().unwrap().name(scheme);
+        let mut g = c.benchmark_group(format!("qformer-{scheme}"));
+        g.sample_size(10).measurement_time(Duration::from_secs(5));
+        g.bench_function(format!("{kernel}/blip2-12x768-q32-s100x1024"), |b| {
+            b.iter(|| pool.install(|| black_box(qf.forward(&queries, 32, &frames, 100))))
+        });
+        g.finish();
+        let _ = std::fs::remove_file(&path);
     }
-    let path = std::env::temp_dir().join(format!("avblip-bench-qformer-{}.safetensors", std::process::id()));
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
-        .iter()
-        .map(|(n, sh, b)| {
-            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, sh.clone(), b).unwrap())
-        })
-        .collect();
-    safetensors::serialize_to_file(views, None, &path).unwrap();
-    let ck = Checkpoint::open(&path).unwrap();
-    let qf = QFormer::load(cfg, &VarBuilder::new(&ck, "")).unwrap();
-    let (queries, frames) = (random(32 * h, 20), random(100 * e, 21));
-    let pool = ThreadPool::new(2).unwrap();
-    let mut g = c.benchmark_group("qformer-f32");
-    g.sample_size(10).measurement_time(Duration::from_secs(5));
-    g.bench_function("blip2-12x768-q32-s100x1024", |b| {
-        b.iter(|| pool.install(|| black_box(qf.forward(&queries, 32, &frames, 100))))
-    });
-    g.finish();
-    let _ = std::fs::remove_file(&path);
 }
 
 criterion_group!(benches, bench_linear, bench_attention, bench_rowwise, bench_qformer);
