@@ -123,6 +123,9 @@ struct ClipPlan {
     reference_confirmation: Option<String>,
     /// Wall time of this clip's generation (prefix and decoding, both tasks).
     seconds: f64,
+    /// The part of `seconds` spent building prefixes: Q-former(s), fusion,
+    /// projection and text embedding (the rest is the decoder: prefill and search).
+    prefix_seconds: f64,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     warnings: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -160,9 +163,12 @@ fn run_task(
     c: usize,
     a: &PlanArgs,
     warnings: &mut Vec<String>,
+    prefix_seconds: &mut f64,
 ) -> Result<(String, Vec<u32>)> {
     let model = job.model;
+    let t0 = std::time::Instant::now();
     let (prefix, _stages, w) = model.prefix(video, sidecar, c, job.spec, job.sources, job.task)?;
+    *prefix_seconds += t0.elapsed().as_secs_f64();
     warnings.extend(w);
     let mut eos = model.opt.config.eos_ids();
     if eos.is_empty() {
@@ -271,6 +277,7 @@ pub fn run(a: &PlanArgs) -> Result<()> {
             reference_actions: ann.filter(|_| a.score).and_then(|x| x.actions.clone()),
             reference_confirmation: ann.filter(|_| a.score).and_then(|x| x.sentence.clone()),
             seconds: 0.0,
+            prefix_seconds: 0.0,
             warnings: Vec::new(),
             error: None,
         };
@@ -279,10 +286,16 @@ pub fn run(a: &PlanArgs) -> Result<()> {
         let conf_job = Job { model: confirm, spec: &specs[1], sources: &sources[1], task: Task::Confirmation };
         let t0 = std::time::Instant::now();
         let result = (|| {
-            let acts =
-                if want_actions { Some(run_task(&act_job, &video, sc, c, a, &mut plan.warnings)?) } else { None };
-            let conf =
-                if want_confirm { Some(run_task(&conf_job, &video, sc, c, a, &mut plan.warnings)?) } else { None };
+            let acts = if want_actions {
+                Some(run_task(&act_job, &video, sc, c, a, &mut plan.warnings, &mut plan.prefix_seconds)?)
+            } else {
+                None
+            };
+            let conf = if want_confirm {
+                Some(run_task(&conf_job, &video, sc, c, a, &mut plan.warnings, &mut plan.prefix_seconds)?)
+            } else {
+                None
+            };
             anyhow::Ok((acts, conf))
         })();
         plan.seconds = t0.elapsed().as_secs_f64();

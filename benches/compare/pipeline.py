@@ -125,7 +125,7 @@ def run_avblip(args, model: Path) -> dict:
     if r.returncode != 0:
         raise SystemExit(f"avblip plan failed: {r.stderr[-2000:]}")
     clips = [json.loads(line) for line in r.stdout.splitlines() if line.startswith('{"clip"')]
-    return {"wall_s": wall, "clip_s": [c["seconds"] for c in clips],
+    return {"wall_s": wall, "clip_s": [c["seconds"] for c in clips], "prefix_s": [c["prefix_seconds"] for c in clips],
             "new_tokens": [len(c.get("actions_ids", [])) for c in clips], "command": " ".join(cmd)}
 
 
@@ -142,10 +142,28 @@ def run_reference(args, model: Path, clip: int) -> dict:
     side = load_sidecar(args.workdir / "video.json")
     tok = load_tokenizer(model)
     with torch.no_grad():
+        m.prefix_embeds(feats, side, clip, None, tok)  # warm-up (first-call allocations)
+        t0 = time.perf_counter()
+        m.prefix_embeds(feats, side, clip, None, tok)
+        prefix = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = m.generate(feats, side, clip, tokenizer=tok, num_beams=5, max_new_tokens=30)
         secs = time.perf_counter() - t0
-    return {"load_s": load, "clip": clip, "clip_s": secs, "new_tokens": len(ids)}
+        # The Q-former alone (12 layers, 32 queries, the clip's 100 frames x 1024), f32 and bf16, best of 5.
+        enc = m.encode_clip(feats[clip])[:FRAMES]  # 100 encoder rows, as the engine's criterion bench
+        qf = {}
+        for name, dt in (("f32", torch.float32), ("bf16", torch.bfloat16)):
+            q, e = m.query_tokens.to(dt), enc.to(dt)
+            mod = m.qformer.to(dt)
+            best = float("inf")
+            for _ in range(6):
+                t0 = time.perf_counter()
+                mod(query_embeds=q, encoder_hidden_states=e[None])
+                best = min(best, time.perf_counter() - t0)
+            qf[name] = best
+        m.qformer.to(torch.float32)
+    return {"load_s": load, "clip": clip, "clip_s": secs, "prefix_s": prefix, "qformer_s": qf,
+            "new_tokens": len(ids)}
 
 
 def main() -> int:
@@ -170,14 +188,18 @@ def main() -> int:
         res["engines"]["torch-f32"] = run_reference(args, mdir, 2)
     print(f"\nper-clip action planning, {SPEC}, {TEXT_MAX_TOKENS} text tokens, 5 beams, 30 new tokens, "
           f"OPT-2.7B shape, {args.threads} threads")
-    print("| engine | clip seconds (0..4) | clip 2 s | new tokens |")
-    print("|---|---|---|---|")
+    print("| engine | clip seconds (0..4) | clip 2 s | of which prefix s | new tokens |")
+    print("|---|---|---|---|---|")
     for name, r in res["engines"].items():
         if name == "torch-f32":
-            print(f"| {name} | - | {r['clip_s']:.2f} | {r['new_tokens']} |")
+            print(f"| {name} | - | {r['clip_s']:.2f} | {r['prefix_s']:.3f} | {r['new_tokens']} |")
         else:
             cs = " ".join(f"{t:.2f}" for t in r["clip_s"])
-            print(f"| {name} | {cs} | {r['clip_s'][2]:.2f} | {r['new_tokens']} |")
+            print(f"| {name} | {cs} | {r['clip_s'][2]:.2f} | {r['prefix_s'][2]:.3f} | {r['new_tokens']} |")
+    if "torch-f32" in res["engines"]:
+        q = res["engines"]["torch-f32"]["qformer_s"]
+        print(f"\nPyTorch Q-former alone (12 x 768, 32 queries, 100 x 1024 frames): f32 {1e3 * q['f32']:.1f} ms, "
+              f"bf16 {1e3 * q['bf16']:.1f} ms (the engine's: cargo bench --bench kernels -- qformer)")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1) + "\n")
     return 0
