@@ -38,6 +38,55 @@ pub struct BenchArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Also compare the next-token logits at every position of fixed prompts with a reference:
+    /// `f32` (the f32 twin of a named random shape) or an OPT model directory (e.g. the checkpoint a
+    /// quantized directory was made from). Prints top-1 agreement and max |Δlogit| / max |logit|.
+    #[arg(long, value_name = "f32|DIR")]
+    pub accuracy_vs: Option<String>,
+}
+
+/// Fixed English prompts for `--accuracy-vs` when the model directory has a tokenizer (else
+/// [`ACCURACY_PROMPTS`] prompts of token ids from the timing formula).
+const ACCURACY_TEXTS: [&str; 4] = [
+    "pick fish from pan, place fish on paper towel, wipe counter with cloth",
+    "I will take the fish out of the pan and put it on the paper towel, then wipe the counter.",
+    "Now I am going to pour the soy sauce into the bowl and stir the sauce with a spoon.",
+    "open fridge, pick egg from fridge, close fridge, cut onion on cutting board, scoop rice into pot",
+];
+const ACCURACY_PROMPTS: usize = 4;
+const ACCURACY_LEN: usize = 64;
+
+/// (top-1 agreement, max |Δlogit| / max |reference logit|, positions) of `model` against
+/// `reference` over every position of the accuracy prompts.
+fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<(f64, f64, usize)> {
+    let v = model.vocab_size();
+    if reference.vocab_size() != v {
+        bail!("--accuracy-vs: the reference has {} logits, the model {v}", reference.vocab_size());
+    }
+    let prompts: Vec<Vec<u32>> = match avblip_tokenizer::Tokenizer::from_dir(dir) {
+        Ok(tok) => ACCURACY_TEXTS.iter().map(|t| tok.encode(t)).collect(),
+        Err(_) => (0..ACCURACY_PROMPTS)
+            .map(|p| (0..ACCURACY_LEN).map(|i| 100 + ((p * ACCURACY_LEN + i) as u32 * 7919) % 40000).collect())
+            .collect(),
+    };
+    let logits = |m: &OptModel, ids: &[u32]| -> Result<Vec<f32>> {
+        let prefix = Prefix::from_ids(m, ids)?;
+        let mut cache = m.new_cache(1, ids.len());
+        Ok(m.forward(&prefix.embeds, 1, ids.len(), &mut cache, true, None)?)
+    };
+    let argmax = |x: &[f32]| (0..x.len()).fold(0, |b, i| if x[i] > x[b] { i } else { b });
+    let (mut agree, mut total, mut worst) = (0usize, 0usize, 0.0f64);
+    for ids in &prompts {
+        let (got, want) = (logits(model, ids)?, logits(reference, ids)?);
+        for (g, w) in got.chunks_exact(v).zip(want.chunks_exact(v)) {
+            total += 1;
+            agree += usize::from(argmax(g) == argmax(w));
+            let scale = w.iter().fold(0.0f32, |m, x| m.max(x.abs())).max(f32::MIN_POSITIVE);
+            let d = g.iter().zip(w).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            worst = worst.max(f64::from(d / scale));
+        }
+    }
+    Ok((agree as f64 / total.max(1) as f64, worst, total))
 }
 
 /// (hidden, layers, heads, ffn) of the released OPT models (ARCH_SPEC §2.1).
@@ -186,13 +235,34 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let scheme = model.scheme();
     let kernel =
         if scheme == QuantScheme::F32 { "faer-f32".to_string() } else { selected_kernel()?.name(scheme).to_string() };
-    let report = json!({
+    let acc = match a.accuracy_vs.as_deref() {
+        None => None,
+        Some(r) => {
+            let rdir = if r == "f32" {
+                if shape_of(&a.shape).is_none() {
+                    bail!("--accuracy-vs f32 needs a named --shape; for a directory give the reference directory");
+                }
+                let cache = a.cache_dir.clone().unwrap_or_else(std::env::temp_dir);
+                random_checkpoint(&a.shape, QuantScheme::F32, &cache)?
+            } else {
+                PathBuf::from(r)
+            };
+            let (reference, _rck) =
+                OptModel::from_dir(&rdir).with_context(|| format!("loading the reference {}", rdir.display()))?;
+            Some((rdir.display().to_string(), accuracy(&dir, &model, &reference)?))
+        }
+    };
+    let mut report = json!({
         "shape": a.shape, "quant": scheme.name(), "kernel": kernel, "threads": rayon::current_num_threads(),
         "load_s": load_s, "mmap_s": mmap_s, "prefill_tokens": ids.len(), "prefill_s": prefill_s, "prefill_tok_s": ids.len() as f64 / prefill_s,
         "decode_tokens": steps, "num_beams": a.num_beams, "decode_s": decode_s, "decode_tok_s": decode_tok_s,
         "weight_bytes_per_token": bytes, "decode_gb_s": bytes * decode_tok_s / 1e9,
         "peak_rss_bytes": peak_rss(),
     });
+    if let Some((rdir, (top1, dlogit, positions))) = &acc {
+        report["accuracy"] = json!({"reference": rdir, "positions": positions, "top1_agreement": top1,
+            "max_dlogit_rel": dlogit});
+    }
     if a.json {
         println!("{report}");
     } else {
@@ -207,6 +277,12 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             bytes * decode_tok_s / 1e9,
             peak_rss().unwrap_or(0) as f64 / (1u64 << 30) as f64
         );
+        if let Some((rdir, (top1, dlogit, positions))) = &acc {
+            println!(
+                "accuracy vs {rdir}: top-1 agreement {:.2} % over {positions} positions, max |Δlogit| / max |logit| {dlogit:.2e}",
+                100.0 * top1
+            );
+        }
     }
     Ok(())
 }

@@ -445,10 +445,7 @@ const MX_MAX: usize = 6;
 /// is the same whatever the block (each row has its own accumulators), so
 /// results do not depend on `m` or on how rows are grouped.
 const fn block_rows(mx: usize) -> usize {
-    match mx {
-        0..=2 => R,
-        _ => 2,
-    }
+    if mx <= 2 { R } else { 2 }
 }
 
 /// For the `MX` output rows `outs`, runs `$body` (which yields
@@ -535,11 +532,7 @@ unsafe fn gemv_mx<const MX: usize>(
     outs: &mut [&mut [f32]; MX],
 ) {
     // `block_rows(MX)` as literals: a const item cannot name the generic `MX`.
-    match block_rows(MX) {
-        R => gemv_rows!(w, x, k, sf, outs, MX, R),
-        2 => gemv_rows!(w, x, k, sf, outs, MX, 2),
-        _ => gemv_rows!(w, x, k, sf, outs, MX, 1),
-    }
+    if block_rows(MX) == R { gemv_rows!(w, x, k, sf, outs, MX, R) } else { gemv_rows!(w, x, k, sf, outs, MX, 2) }
 }
 
 /// `out[i][r] = W[r] · x[i*k..(i+1)*k]` for every row `r` in `w` and every
