@@ -516,6 +516,17 @@ impl LayerCache {
 /// first `used` values for every further use of the same origin.
 fn gather(old: &mut Vec<Vec<f32>>, origin: &[usize], used: usize) {
     let mut taken: Vec<Option<Vec<f32>>> = old.drain(..).map(Some).collect();
+    // Buffers no new sequence comes from are recycled for the duplicated ones:
+    // a fresh multi-MB buffer per duplicate and beam step costs page faults and
+    // zeroing on the order of the step's own weight reads. Only `..used` is ever
+    // read (positions past it are written before they are attended to), so a
+    // recycled buffer needs no clearing.
+    let mut wanted = vec![false; taken.len()];
+    for &o in origin {
+        wanted[o] = true;
+    }
+    let mut spare: Vec<Vec<f32>> =
+        taken.iter_mut().zip(&wanted).filter(|(_, w)| !**w).filter_map(|(t, _)| t.take()).collect();
     let mut first_use = vec![usize::MAX; taken.len()];
     for (i, &o) in origin.iter().enumerate() {
         let buf = match taken[o].take() {
@@ -525,7 +536,7 @@ fn gather(old: &mut Vec<Vec<f32>>, origin: &[usize], used: usize) {
             }
             None => {
                 let src: &Vec<f32> = &old[first_use[o]];
-                let mut b = vec![0.0; src.len()];
+                let mut b = spare.pop().unwrap_or_else(|| vec![0.0; src.len()]);
                 b[..used].copy_from_slice(&src[..used]);
                 b
             }
@@ -576,5 +587,33 @@ impl KvCache {
             gather(&mut l.v, origin, used);
         }
         self.batch = origin.len();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::gather;
+
+    #[test]
+    fn gather_duplicates_drops_and_recycles() {
+        // Four sequences of capacity 6, 4 values used; new order keeps 2, duplicates 0 twice, drops 1 and 3.
+        let mut bufs: Vec<Vec<f32>> = (0..4).map(|s| (0..6).map(|j| (10 * s + j) as f32).collect()).collect();
+        let ptrs: Vec<*const f32> = bufs.iter().map(|b| b.as_ptr()).collect();
+        gather(&mut bufs, &[2, 0, 0, 0], 4);
+        assert_eq!(bufs.len(), 4);
+        for (b, src) in bufs.iter().zip([2, 0, 0, 0]) {
+            let want: Vec<f32> = (0..4).map(|j| (10 * src + j) as f32).collect();
+            assert_eq!(&b[..4], &want[..]);
+            assert_eq!(b.len(), 6);
+        }
+        // No allocation: the two dropped buffers (1, 3) hold two of the three copies of 0.
+        let now: Vec<*const f32> = bufs.iter().map(|b| b.as_ptr()).collect();
+        assert_eq!(now[0], ptrs[2]);
+        assert_eq!(now[1], ptrs[0]);
+        assert!(now[2..].iter().all(|p| *p == ptrs[1] || *p == ptrs[3]));
+        // Fan-out from one sequence allocates what it must.
+        let mut one = vec![vec![1.0f32, 2.0, 0.0]];
+        gather(&mut one, &[0, 0, 0], 2);
+        assert!(one.iter().all(|b| b[..2] == [1.0, 2.0] && b.len() == 3));
     }
 }
