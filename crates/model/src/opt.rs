@@ -14,7 +14,7 @@
 use std::path::Path;
 
 use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
-use avblip_tensor::attention::{AttnDims, Mask, attention};
+use avblip_tensor::attention::{AttnDims, Mask, attention_split};
 use avblip_tensor::{Buffer, ops};
 use serde::Deserialize;
 
@@ -420,14 +420,16 @@ impl OptModel {
             q.iter_mut().for_each(|v| *v *= scaling); // HF scales q before q·kᵀ
             let lc = &mut cache.layers[li];
             layer.k_proj.forward_into(&a, rows, &mut kv);
-            lc.write_k(&kv, t, past, h);
+            let at = past - cache.shared;
+            lc.write_k(&kv, t, at, h);
             layer.v_proj.forward_into(&a, rows, &mut kv);
-            lc.write_v(&kv, t, past, h);
+            lc.write_v(&kv, t, at, h);
             for s in 0..b {
-                let (k, v) = cache.seq(li, s, past + t);
+                let (shared, own) = cache.seq(li, s, past + t);
                 let dims = AttnDims { lq: t, lk: past + t, heads, head_dim: hd };
                 let mask = Mask { causal_past: Some(past), key_bias: None };
-                attention(&q[s * t * h..(s + 1) * t * h], k, v, dims, 1.0, mask, &mut ctx[s * t * h..(s + 1) * t * h]);
+                let (qs, out) = (&q[s * t * h..(s + 1) * t * h], &mut ctx[s * t * h..(s + 1) * t * h]);
+                attention_split(qs, shared, cache.shared, own, dims, 1.0, mask, out);
             }
             layer.out_proj.forward_into(&ctx, rows, &mut tmp);
             ops::add_inplace(&mut x, &tmp);
@@ -479,8 +481,15 @@ impl OptModel {
 }
 
 /// Per-layer keys and values for `batch` sequences, preallocated to
-/// `capacity` positions (one `[capacity, hidden]` buffer per sequence, so a
-/// beam reorder moves buffers and copies only the beams that fork).
+/// `capacity` positions.
+///
+/// The first `shared` positions are stored once for all sequences: when a
+/// one-sequence prompt fans out to K beams ([`KvCache::reorder`]), its keys
+/// and values become the shared segment instead of being copied K times, so
+/// a beam step reads the prompt's cache once rather than once per beam
+/// (from cache, mostly) and a reorder copies only the generated positions of
+/// the beams that fork. Each sequence owns a `[capacity − shared, hidden]`
+/// buffer for the rest.
 #[derive(Clone, Debug)]
 pub struct KvCache {
     layers: Vec<LayerCache>,
@@ -489,26 +498,32 @@ pub struct KvCache {
     width: usize,
     /// Cached positions (the same for every sequence).
     len: usize,
+    /// Leading positions held in the shared segment.
+    shared: usize,
 }
 
 #[derive(Clone, Debug)]
 struct LayerCache {
-    /// Per sequence: `[capacity, width]`.
+    /// Shared by all sequences: `[shared, width]`.
+    shared_k: Vec<f32>,
+    shared_v: Vec<f32>,
+    /// Per sequence: `[capacity − shared, width]`.
     k: Vec<Vec<f32>>,
     v: Vec<Vec<f32>>,
 }
 
 impl LayerCache {
-    fn write(bufs: &mut [Vec<f32>], src: &[f32], t: usize, past: usize, w: usize) {
+    /// Writes `t` new positions per sequence, starting at own-segment row `at`.
+    fn write(bufs: &mut [Vec<f32>], src: &[f32], t: usize, at: usize, w: usize) {
         for (s, buf) in bufs.iter_mut().enumerate() {
-            buf[past * w..(past + t) * w].copy_from_slice(&src[s * t * w..(s + 1) * t * w]);
+            buf[at * w..(at + t) * w].copy_from_slice(&src[s * t * w..(s + 1) * t * w]);
         }
     }
-    fn write_k(&mut self, src: &[f32], t: usize, past: usize, w: usize) {
-        Self::write(&mut self.k, src, t, past, w);
+    fn write_k(&mut self, src: &[f32], t: usize, at: usize, w: usize) {
+        Self::write(&mut self.k, src, t, at, w);
     }
-    fn write_v(&mut self, src: &[f32], t: usize, past: usize, w: usize) {
-        Self::write(&mut self.v, src, t, past, w);
+    fn write_v(&mut self, src: &[f32], t: usize, at: usize, w: usize) {
+        Self::write(&mut self.v, src, t, at, w);
     }
 }
 
@@ -548,8 +563,8 @@ fn gather(old: &mut Vec<Vec<f32>>, origin: &[usize], used: usize) {
 impl KvCache {
     fn new(n_layers: usize, batch: usize, capacity: usize, width: usize) -> Self {
         let seqs = vec![vec![0.0; capacity * width]; batch];
-        let layer = LayerCache { k: seqs.clone(), v: seqs };
-        KvCache { layers: vec![layer; n_layers], batch, capacity, width, len: 0 }
+        let layer = LayerCache { shared_k: Vec::new(), shared_v: Vec::new(), k: seqs.clone(), v: seqs };
+        KvCache { layers: vec![layer; n_layers], batch, capacity, width, len: 0, shared: 0 }
     }
 
     /// Cached positions.
@@ -567,10 +582,12 @@ impl KvCache {
         self.batch
     }
 
-    /// Keys and values of sequence `s` in layer `l`, first `len` positions.
-    fn seq(&self, l: usize, s: usize, len: usize) -> (&[f32], &[f32]) {
+    /// Keys and values of sequence `s` in layer `l`, first `len` positions:
+    /// the shared segment (`self.shared` rows) and the sequence's own rows.
+    fn seq(&self, l: usize, s: usize, len: usize) -> ((&[f32], &[f32]), (&[f32], &[f32])) {
         let lc = &self.layers[l];
-        (&lc.k[s][..len * self.width], &lc.v[s][..len * self.width])
+        let own = (len - self.shared) * self.width;
+        ((&lc.shared_k, &lc.shared_v), (&lc.k[s][..own], &lc.v[s][..own]))
     }
 
     /// Reorders sequences so that new sequence `i` is old sequence
@@ -581,7 +598,23 @@ impl KvCache {
         if origin.len() == self.batch && origin.iter().enumerate().all(|(i, &o)| i == o) {
             return;
         }
-        let used = self.len * self.width;
+        if self.batch == 1 && self.shared == 0 && self.len > 0 {
+            // Fan-out of a prompt: its positions become the shared segment.
+            let (len, w, own) = (self.len, self.width, (self.capacity - self.len) * self.width);
+            for l in &mut self.layers {
+                for (shared, bufs) in [(&mut l.shared_k, &mut l.k), (&mut l.shared_v, &mut l.v)] {
+                    let mut b = std::mem::take(&mut bufs[0]);
+                    b.truncate(len * w);
+                    b.shrink_to_fit();
+                    *shared = b;
+                    *bufs = vec![vec![0.0; own]; origin.len()];
+                }
+            }
+            self.shared = len;
+            self.batch = origin.len();
+            return;
+        }
+        let used = (self.len - self.shared) * self.width;
         for l in &mut self.layers {
             gather(&mut l.k, origin, used);
             gather(&mut l.v, origin, used);

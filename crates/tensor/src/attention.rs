@@ -86,8 +86,39 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// each output head-slice is computed by one thread.
 pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, mask: Mask<'_>, out: &mut [f32]) {
     dims.check(q, k, v, out, &mask);
+    attention_split(q, (k, v), dims.lk, (&[], &[]), dims, scale, mask, out)
+}
+
+/// [`attention`] over keys stored in two segments: logical key `j < n0` is
+/// row `j` of `(k0, v0)`, key `j ≥ n0` row `j − n0` of `(k1, v1)`;
+/// `dims.lk` counts both. Blocks and summation order follow the logical
+/// index, so the result is bit-identical to [`attention`] on the
+/// concatenation. Beam search keeps the prompt's keys once, shared by every
+/// beam, and each beam's generated keys in its own segment.
+///
+/// # Panics
+/// If a segment is shorter than its rows or `n0 > dims.lk`.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_split(
+    q: &[f32],
+    (k0, v0): (&[f32], &[f32]),
+    n0: usize,
+    (k1, v1): (&[f32], &[f32]),
+    dims: AttnDims,
+    scale: f32,
+    mask: Mask<'_>,
+    out: &mut [f32],
+) {
     let AttnDims { lq, heads, head_dim: d, .. } = dims;
     let w = heads * d;
+    assert!(n0 <= dims.lk, "attention: {n0} shared keys of {}", dims.lk);
+    let n1 = dims.lk - n0;
+    assert!(k0.len() >= n0 * w && v0.len() >= n0 * w, "attention: shared segment shorter than {n0} rows");
+    assert!(k1.len() >= n1 * w && v1.len() >= n1 * w, "attention: own segment shorter than {n1} rows");
+    assert!(q.len() >= lq * w && out.len() >= lq * w, "attention: q/out shorter than [{lq}, {w}]");
+    if let Some(b) = mask.key_bias {
+        assert!(b.len() >= dims.lk, "attention: key_bias has {} values, need {}", b.len(), dims.lk);
+    }
     if lq == 0 || w == 0 {
         return;
     }
@@ -105,7 +136,12 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, ma
             let sc = &mut scores[..nb];
             for (t, sj) in sc.iter_mut().enumerate() {
                 let j = j0 + t;
-                *sj = dot(qi, &k[j * w + h * d..j * w + (h + 1) * d]) * scale + mask.key_bias.map_or(0.0, |b| b[j]);
+                let kj = if j < n0 {
+                    &k0[j * w + h * d..j * w + (h + 1) * d]
+                } else {
+                    &k1[(j - n0) * w + h * d..(j - n0) * w + (h + 1) * d]
+                };
+                *sj = dot(qi, kj) * scale + mask.key_bias.map_or(0.0, |b| b[j]);
             }
             let bm = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             if bm == f32::NEG_INFINITY {
@@ -124,7 +160,12 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, ma
             for (t, &p) in sc.iter().enumerate() {
                 let j = j0 + t;
                 l += p;
-                for (a, &x) in o.iter_mut().zip(&v[j * w + h * d..j * w + (h + 1) * d]) {
+                let vj = if j < n0 {
+                    &v0[j * w + h * d..j * w + (h + 1) * d]
+                } else {
+                    &v1[(j - n0) * w + h * d..(j - n0) * w + (h + 1) * d]
+                };
+                for (a, &x) in o.iter_mut().zip(vj) {
                     *a += p * x;
                 }
             }

@@ -1,7 +1,7 @@
 //! Every kernel against its scalar reference twin, over awkward sizes.
 
 use avblip_tensor::ThreadPool;
-use avblip_tensor::attention::{AttnDims, Mask, attention, attention_ref};
+use avblip_tensor::attention::{AttnDims, Mask, attention, attention_ref, attention_split};
 use avblip_tensor::matmul::{COL_BLOCK, linear, linear_ref};
 use avblip_tensor::ops::*;
 
@@ -114,6 +114,33 @@ fn attention_is_bitwise_identical_at_1_and_2_threads() {
     p1.install(|| attention(&q, &k, &v, dims, 0.25, mask, &mut a));
     p2.install(|| attention(&q, &k, &v, dims, 0.25, mask, &mut b));
     assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+#[test]
+fn split_keys_are_bitwise_the_concatenation() {
+    // Beam search's shared prompt segment + a beam's own keys must give exactly
+    // what one contiguous cache gives, wherever the split falls (inside a
+    // 64-key block, on its edge, all shared, nothing shared).
+    let mut rng = Rng(9);
+    let (heads, d) = (4, 16);
+    let w = heads * d;
+    for (lq, lk) in [(1usize, 1usize), (1, 70), (3, 130), (5, 200)] {
+        let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
+        let dims = AttnDims { lq, lk, heads, head_dim: d };
+        let mask = Mask { causal_past: Some(lk - lq), key_bias: None };
+        let mut want = vec![0.0; lq * w];
+        attention(&q, &k, &v, dims, 0.3, mask, &mut want);
+        for n0 in [0, 1, lk / 2, 63.min(lk), 64.min(lk), lk] {
+            let mut got = vec![0.0; lq * w];
+            let (k0, k1) = k.split_at(n0 * w);
+            let (v0, v1) = v.split_at(n0 * w);
+            attention_split(&q, (k0, v0), n0, (k1, v1), dims, 0.3, mask, &mut got);
+            assert!(
+                got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "lq {lq} lk {lk}: split at {n0} differs"
+            );
+        }
+    }
 }
 
 #[test]
