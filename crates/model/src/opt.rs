@@ -502,6 +502,9 @@ pub struct KvCache {
     shared: usize,
 }
 
+/// Keys and values of some cached rows, `[rows, width]` each.
+type KvRows<'a> = (&'a [f32], &'a [f32]);
+
 #[derive(Clone, Debug)]
 struct LayerCache {
     /// Shared by all sequences: `[shared, width]`.
@@ -584,7 +587,7 @@ impl KvCache {
 
     /// Keys and values of sequence `s` in layer `l`, first `len` positions:
     /// the shared segment (`self.shared` rows) and the sequence's own rows.
-    fn seq(&self, l: usize, s: usize, len: usize) -> ((&[f32], &[f32]), (&[f32], &[f32])) {
+    fn seq(&self, l: usize, s: usize, len: usize) -> (KvRows<'_>, KvRows<'_>) {
         let lc = &self.layers[l];
         let own = (len - self.shared) * self.width;
         ((&lc.shared_k, &lc.shared_v), (&lc.k[s][..own], &lc.v[s][..own]))
