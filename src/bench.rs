@@ -47,11 +47,17 @@ pub struct BenchArgs {
 
 /// Fixed English prompts for `--accuracy-vs` when the model directory has a tokenizer (else
 /// [`ACCURACY_PROMPTS`] prompts of token ids from the timing formula).
-const ACCURACY_TEXTS: [&str; 4] = [
+const ACCURACY_TEXTS: [&str; 10] = [
     "pick fish from pan, place fish on paper towel, wipe counter with cloth",
     "I will take the fish out of the pan and put it on the paper towel, then wipe the counter.",
     "Now I am going to pour the soy sauce into the bowl and stir the sauce with a spoon.",
     "open fridge, pick egg from fridge, close fridge, cut onion on cutting board, scoop rice into pot",
+    "A person cuts the tomato with the knife. Then they place the knife on the counter.",
+    "okay so now we add the butter to the pan and let it melt like that",
+    "pick knife from counter, cut carrot with knife, place knife on counter, turn on stove",
+    "Let me squeeze the lemon over the salad and then stir the salad in the bowl.",
+    "The video shows a soup being prepared in a bright home kitchen with a large pot on the stove.",
+    "turn off stove, pick pot from stove, pour soup into bowl, place pot on counter",
 ];
 const ACCURACY_PROMPTS: usize = 4;
 const ACCURACY_LEN: usize = 64;
