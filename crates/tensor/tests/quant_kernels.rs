@@ -8,9 +8,21 @@
 //! `(k + groups + 2) · ε · Σ|w_j x_j|` with `ε = 2⁻²³` (the extra terms
 //! cover the per-group scale multiply-adds). Prefill (`m > GEMV_MAX_M`)
 //! dequantizes bit-identically and runs the same faer product, so there the
-//! kernels must agree bit for bit.
+//! kernels must agree bit for bit, except the `amx` kernel's int8 / int4
+//! prefill.
+//!
+//! AMX prefill (int8 / int4, `m > GEMV_MAX_M`): bf16 tiles on split
+//! operands (see `kernels/x86_64_amx.rs`). Against the exact product of the
+//! dequantized weights and the f32 activations, with `P = Σ_j |w_j x_j|`:
+//! `|out − exact| ≤ (3 · 2⁻¹⁸ + (3k + 64) · 2⁻²⁴) · P` (the split of `x`
+//! and of group-scaled `w` to `2⁻¹⁸`, the dropped `w_lo · x_lo` term, and
+//! f32 accumulation of up to `3k` products). Tested against an f64
+//! reference ([`amx_prefill_matches_f64_reference`]); skipped with a
+//! notice when the host has no AMX.
 
-use avblip_tensor::quant::{GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, available_kernels, matmul_q_with};
+use avblip_tensor::quant::{
+    GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, TILE_PANEL, available_kernels, matmul_q_with,
+};
 
 /// Small deterministic RNG (xorshift64*) with a Box–Muller Gaussian.
 struct Rng(u64);
@@ -58,6 +70,18 @@ fn abs_dot(wf: &[f32], x: &[f32], k: usize, i: usize, r: usize) -> f64 {
     (0..k).map(|j| (wf[r * k + j] as f64 * x[i * k + j] as f64).abs()).sum()
 }
 
+/// Whether `kind` runs the prefill of `scheme` on AMX tiles (not bitwise
+/// equal to the scalar twin, see the module docs).
+fn tile_prefill(kind: KernelKind, scheme: QuantScheme) -> bool {
+    kind == KernelKind::Amx && matches!(scheme, QuantScheme::Int8 { .. } | QuantScheme::Int4 { .. })
+}
+
+/// The AMX prefill error bound for reduction length `k` and `P = Σ|w x|`
+/// (plus `|bias|`), see the module docs.
+fn amx_tol(k: usize, p: f64) -> f64 {
+    (3.0 * 2f64.powi(-18) + (3 * k + 64) as f64 * 2f64.powi(-24)) * p + 1e-30
+}
+
 #[test]
 fn every_kernel_matches_scalar_twin() {
     let kernels = available_kernels();
@@ -98,6 +122,23 @@ fn every_kernel_matches_scalar_twin() {
                         let mut got = vec![f32::NAN; m * n];
                         matmul_q_with(kernel, &x, &q, bias, &mut got, m);
                         let name = kernel.name(scheme);
+                        if m > GEMV_MAX_M && tile_prefill(kind, scheme) {
+                            for i in 0..m {
+                                for r in 0..n {
+                                    let exact: f64 =
+                                        (0..k).map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64).sum::<f64>()
+                                            + bias.map_or(0.0, |b| b[r] as f64);
+                                    let p = abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64);
+                                    let (a, tol) = (got[i * n + r] as f64, amx_tol(k, p));
+                                    assert!(
+                                        (a - exact).abs() <= tol,
+                                        "{name} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs exact {exact} (tol {tol:e})"
+                                    );
+                                }
+                            }
+                            cases += 1;
+                            continue;
+                        }
                         if m > GEMV_MAX_M {
                             let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
                             assert!(same, "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical");
@@ -234,5 +275,126 @@ fn misaligned_view_matches_owned() {
         let mut got = vec![0.0; n];
         matmul_q_with(Kernel::best(), &x, &v, None, &mut got, 1);
         assert_eq!(got, want, "{scheme}");
+    }
+}
+
+/// The AMX kernel, or `None` with a notice when the host lacks it.
+fn amx_kernel(test: &str) -> Option<Kernel> {
+    let k = Kernel::new(KernelKind::Amx);
+    if k.is_none() {
+        eprintln!("{test}: skipped, this host has no AMX-BF16 (or the OS did not grant the tile state)");
+    }
+    k
+}
+
+const INT_SCHEMES: [QuantScheme; 9] = [
+    QuantScheme::Int8 { group: 0 },
+    QuantScheme::Int8 { group: 16 },
+    QuantScheme::Int8 { group: 64 },
+    QuantScheme::Int8 { group: 128 },
+    QuantScheme::Int4 { group: 0 },
+    QuantScheme::Int4 { group: 32 },
+    QuantScheme::Int4 { group: 64 },
+    QuantScheme::Int4 { group: 128 },
+    QuantScheme::Int4 { group: 256 },
+];
+
+/// Runs the AMX prefill at one shape against an f64 reference; returns the
+/// largest `|error| / P`.
+fn check_amx_shape(kernel: Kernel, scheme: QuantScheme, (m, n, k): (usize, usize, usize), rng: &mut Rng) -> f64 {
+    let w = rng.vec(n * k);
+    let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+    let wf = q.to_f32();
+    // Activations with a few large outliers, like OPT's.
+    let mut x = rng.vec(m * k);
+    for v in x.iter_mut().step_by(97) {
+        *v *= 40.0;
+    }
+    let bias = rng.vec(n);
+    let bias = (n % 2 == 1).then_some(&bias[..]);
+    let mut got = vec![f32::NAN; m * n];
+    matmul_q_with(kernel, &x, &q, bias, &mut got, m);
+    let name = kernel.name(scheme);
+    let mut worst = 0.0f64;
+    for i in 0..m {
+        let xi = &x[i * k..(i + 1) * k];
+        for r in 0..n {
+            let wr = &wf[r * k..(r + 1) * k];
+            let b = bias.map_or(0.0, |b| b[r] as f64);
+            let exact: f64 = wr.iter().zip(xi).map(|(&w, &x)| w as f64 * x as f64).sum::<f64>() + b;
+            let p: f64 = wr.iter().zip(xi).map(|(&w, &x)| (w as f64 * x as f64).abs()).sum::<f64>() + b.abs();
+            let err = (got[i * n + r] as f64 - exact).abs();
+            let tol = amx_tol(k, p);
+            assert!(
+                err <= tol,
+                "{name} {scheme} m={m} n={n} k={k} [{i},{r}]: {} vs exact {exact} (err {err:e}, tol {tol:e})",
+                got[i * n + r]
+            );
+            worst = worst.max(err / p.max(1e-30));
+        }
+    }
+    worst
+}
+
+#[test]
+fn amx_prefill_matches_f64_reference() {
+    let Some(kernel) = amx_kernel("amx_prefill_matches_f64_reference") else { return };
+    let mut rng = Rng(0xa3c5);
+    let mut worst = 0.0f64;
+    let mut cases = 0;
+    for scheme in INT_SCHEMES {
+        // k at and around tile (32), group and chunk (1024) boundaries.
+        for k in [1usize, 16, 31, 32, 48, 64, 96, 128, 160, 256, 320, 1024, 1056, 2112] {
+            if scheme.validate(k).is_err() {
+                continue;
+            }
+            for (m, n) in [(9, 5), (17, 33), (31, 17), (33, 130), (100, 31), (64, 257)] {
+                worst = worst.max(check_amx_shape(kernel, scheme, (m, n, k), &mut rng));
+                cases += 1;
+            }
+        }
+    }
+    // Full-size shapes (m up to 300, k up to 10240), few output channels.
+    for (scheme, (m, n, k)) in [
+        (QuantScheme::Int8 { group: 0 }, (300, 40, 2560)),
+        (QuantScheme::Int8 { group: 0 }, (300, 19, 10240)),
+        (QuantScheme::Int8 { group: 128 }, (257, 33, 10240)),
+        (QuantScheme::Int4 { group: 32 }, (300, 21, 10240)),
+        (QuantScheme::Int4 { group: 0 }, (64, 160, 2560)),
+    ] {
+        worst = worst.max(check_amx_shape(kernel, scheme, (m, n, k), &mut rng));
+        cases += 1;
+    }
+    eprintln!("{cases} AMX prefill shapes; worst |error| / Σ|w x| = {worst:.3e}");
+}
+
+#[test]
+fn amx_prefill_bitwise_identical_for_1_and_2_threads() {
+    let Some(kernel) = amx_kernel("amx_prefill_bitwise_identical_for_1_and_2_threads") else { return };
+    let mut rng = Rng(11);
+    // Several panels, a partial last panel, odd m, and two k chunks.
+    let (n, k) = (3 * TILE_PANEL + 77, 1088);
+    let w = rng.vec(n * k);
+    let bias = rng.vec(n);
+    let pools: Vec<rayon::ThreadPool> =
+        [1, 2].iter().map(|&t| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap()).collect();
+    for scheme in [QuantScheme::Int8 { group: 0 }, QuantScheme::Int8 { group: 64 }, QuantScheme::Int4 { group: 32 }] {
+        let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+        for m in [9usize, 47, 300] {
+            let x = rng.vec(m * k);
+            let run = |pool: &rayon::ThreadPool| {
+                let mut out = vec![0.0f32; m * n];
+                pool.install(|| matmul_q_with(kernel, &x, &q, Some(&bias), &mut out, m));
+                out
+            };
+            let (a, b) = (run(&pools[0]), run(&pools[1]));
+            assert!(
+                a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{} {scheme} m={m}: 1 vs 2 threads differ",
+                kernel.name(scheme)
+            );
+            // And the same again (buffers reused across calls).
+            assert!(run(&pools[1]).iter().zip(&a).all(|(a, b)| a.to_bits() == b.to_bits()), "{scheme} m={m}: rerun");
+        }
     }
 }

@@ -6,6 +6,10 @@
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
+//! * **Prefill on tiles** (the `amx` kernel, int8 / int4 weights): the
+//!   activations are packed once per call (bf16 hi + lo halves), and each
+//!   task runs the AMX tile GEMM on a panel of [`TILE_PANEL`] weight rows
+//!   (see `kernels/x86_64_amx.rs` for the blocking and the error bound).
 //!
 //! # Determinism
 //! Work is cut into column blocks whose size is a function of the shape
@@ -27,6 +31,10 @@ use super::kernels::{Kernel, selected_kernel};
 pub const GEMV_MAX_M: usize = 8;
 /// Output channels per prefill task (one f32 weight panel of `GEMM_PANEL × k`).
 pub const GEMM_PANEL: usize = 128;
+/// Output channels per tile-prefill task (AMX kernel, int8 / int4). Every
+/// task streams all packed activations (`4 · m · k` bytes) once, so wider
+/// panels than [`GEMM_PANEL`] cut that traffic; 10 tasks at `n = 2560`.
+pub const TILE_PANEL: usize = 256;
 /// Target weight bytes streamed per decode task: large enough to amortize
 /// rayon's per-task cost (~µs), small enough to balance two cores.
 const GEMV_TASK_BYTES: usize = 256 << 10;
@@ -76,6 +84,16 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
             let mut rows: Vec<&mut [f32]> =
                 o.row_iter_mut().map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut()).collect();
             kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows);
+            for o_i in rows {
+                add_bias(o_i, bias, r0);
+            }
+        });
+    } else if let Some(xt) = kernel.pack_tile_x(w.scheme(), x, m, k) {
+        out_mat.par_col_chunks_mut(TILE_PANEL).enumerate().for_each(|(c, o)| {
+            let (r0, nr) = (c * TILE_PANEL, o.ncols());
+            let mut rows: Vec<&mut [f32]> =
+                o.row_iter_mut().map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut()).collect();
+            kernel.tile_gemm(&xt, w.rows(r0, r0 + nr), &mut rows);
             for o_i in rows {
                 add_bias(o_i, bias, r0);
             }

@@ -9,9 +9,10 @@
 //! * [`QMatrix`]: a view over packed bytes (borrowed from an mmap when
 //!   aligned, copied otherwise), or an owned matrix from [`QMatrix::quantize`].
 //! * [`matmul_q`]: `out = x · Wᵀ + b`, GEMV for decode (`m <= 4`),
-//!   dequantized panels + faer for prefill; parallel over output channels
+//!   dequantized panels + faer for prefill (AMX tiles for int8 / int4 when
+//!   the CPU has them); parallel over output channels
 //!   only, so results do not depend on the thread count.
-//! * [`Kernel`] / [`KernelKind`]: `scalar`, `avx2`, `avx512`, chosen once
+//! * [`Kernel`] / [`KernelKind`]: `scalar`, `avx2`, `avx512`, `amx`, chosen once
 //!   ([`selected_kernel`]), forced with `AVBLIP_KERNEL`.
 //!
 //! ```
@@ -32,4 +33,4 @@ mod matmul;
 
 pub use format::{QMatrix, QuantError, QuantScheme};
 pub use kernels::{Kernel, KernelKind, available_kernels, choose_kernel, selected_kernel};
-pub use matmul::{GEMM_PANEL, GEMV_MAX_M, matmul_q, matmul_q_with};
+pub use matmul::{GEMM_PANEL, GEMV_MAX_M, TILE_PANEL, matmul_q, matmul_q_with};

@@ -3,11 +3,16 @@
 //!
 //! * [`Kernel`] values can only be made by [`Kernel::new`], which checks the
 //!   CPU: holding one is the proof that its instructions are supported. The
-//!   x86 variants carry an ISA token (`Avx2Isa`, `Avx512Isa`) whose only
-//!   constructor runs `is_x86_feature_detected!`.
+//!   x86 variants carry an ISA token (`Avx2Isa`, `Avx512Isa`, `AmxIsa`)
+//!   whose only constructor runs `is_x86_feature_detected!` (and for AMX
+//!   CPUID, XCR0 and the Linux tile-permission request).
+//! * `amx` is `avx512` plus AMX-BF16 tiles for the int8 / int4 prefill
+//!   GEMM (`Kernel::pack_tile_x`, `Kernel::tile_gemm`); decode, dequant
+//!   and every float scheme run the AVX-512 code, so `AVBLIP_KERNEL=avx512`
+//!   is exactly the kernel without the tiles.
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
-//!   `OnceLock`: the best available (`avx512 → avx2 → scalar`), or the one
-//!   named by `AVBLIP_KERNEL=scalar|avx2|avx512`. A forced kernel that is
+//!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
+//!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
 //!   unknown or unsupported is an error ([`QuantError::BadKernel`]), never
 //!   a silent fallback and never an illegal instruction.
 //! * [`available_kernels`] lists every kernel this host can run, so tests
@@ -22,11 +27,13 @@ use crate::quant::format::{QuantError, QuantScheme, Rows};
 
 pub(crate) mod scalar;
 #[cfg(target_arch = "x86_64")]
+mod x86_64_amx;
+#[cfg(target_arch = "x86_64")]
 mod x86_64_avx2;
 #[cfg(target_arch = "x86_64")]
 mod x86_64_avx512;
 
-/// Environment variable that forces a kernel: `scalar`, `avx2` or `avx512`.
+/// Environment variable that forces a kernel: `scalar`, `avx2`, `avx512` or `amx`.
 pub const KERNEL_ENV: &str = "AVBLIP_KERNEL";
 
 /// The kernel families, fastest last.
@@ -38,18 +45,23 @@ pub enum KernelKind {
     Avx2,
     /// AVX-512 F/BW/VL (`x86_64-*-avx512`).
     Avx512,
+    /// AVX-512 plus AMX-BF16 tiles for int8 / int4 prefill
+    /// (`x86_64-i8bf16-amx`, `x86_64-i4bf16-amx`; float schemes and decode
+    /// as `avx512`).
+    Amx,
 }
 
 impl KernelKind {
     /// All kinds, in order of preference (best first).
-    pub const PREFERENCE: [KernelKind; 3] = [KernelKind::Avx512, KernelKind::Avx2, KernelKind::Scalar];
+    pub const PREFERENCE: [KernelKind; 4] = [KernelKind::Amx, KernelKind::Avx512, KernelKind::Avx2, KernelKind::Scalar];
 
-    /// The `AVBLIP_KERNEL` spelling: `scalar`, `avx2`, `avx512`.
+    /// The `AVBLIP_KERNEL` spelling: `scalar`, `avx2`, `avx512`, `amx`.
     pub fn name(self) -> &'static str {
         match self {
             KernelKind::Scalar => "scalar",
             KernelKind::Avx2 => "avx2",
             KernelKind::Avx512 => "avx512",
+            KernelKind::Amx => "amx",
         }
     }
 
@@ -72,6 +84,14 @@ enum Inner {
     Avx2(x86_64_avx2::Avx2Isa),
     #[cfg(target_arch = "x86_64")]
     Avx512(x86_64_avx512::Avx512Isa),
+    #[cfg(target_arch = "x86_64")]
+    Amx(x86_64_amx::AmxIsa),
+}
+
+/// Activations packed for [`Kernel::tile_gemm`], once per call.
+pub(crate) enum TileX {
+    #[cfg(target_arch = "x86_64")]
+    Amx(x86_64_amx::PackedX),
 }
 
 impl Kernel {
@@ -83,6 +103,8 @@ impl Kernel {
             KernelKind::Avx2 => x86_64_avx2::Avx2Isa::new().map(Inner::Avx2),
             #[cfg(target_arch = "x86_64")]
             KernelKind::Avx512 => x86_64_avx512::Avx512Isa::new().map(Inner::Avx512),
+            #[cfg(target_arch = "x86_64")]
+            KernelKind::Amx => x86_64_amx::AmxIsa::new().map(Inner::Amx),
             #[cfg(not(target_arch = "x86_64"))]
             _ => None,
         };
@@ -107,13 +129,17 @@ impl Kernel {
             Inner::Avx2(_) => KernelKind::Avx2,
             #[cfg(target_arch = "x86_64")]
             Inner::Avx512(_) => KernelKind::Avx512,
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(_) => KernelKind::Amx,
         }
     }
 
     /// rten-style `{arch}-{dtypes}-{variant}` name of the code path that
     /// runs `scheme`, e.g. `x86_64-i8f32-avx512` or `generic-f16f32-scalar`.
+    /// For `amx` this is the prefill path (`x86_64-i8bf16-amx`); its decode
+    /// and float schemes run the `avx512` code.
     pub fn name(&self, scheme: QuantScheme) -> &'static str {
-        const NAMES: [[&str; 5]; 3] = [
+        const NAMES: [[&str; 5]; 4] = [
             [
                 "generic-f32-scalar",
                 "generic-f16f32-scalar",
@@ -128,6 +154,13 @@ impl Kernel {
                 "x86_64-bf16f32-avx512",
                 "x86_64-i8f32-avx512",
                 "x86_64-i4f32-avx512",
+            ],
+            [
+                "x86_64-f32-avx512",
+                "x86_64-f16f32-avx512",
+                "x86_64-bf16f32-avx512",
+                "x86_64-i8bf16-amx",
+                "x86_64-i4bf16-amx",
             ],
         ];
         let dtype = match scheme {
@@ -147,6 +180,8 @@ impl Kernel {
         match self.inner {
             #[cfg(target_arch = "x86_64")]
             Inner::Avx512(isa) => x86_64_avx512::gemv(isa, x, k, w, out),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(isa) => x86_64_avx512::gemv(isa.avx512(), x, k, w, out),
             _ => {
                 for (i, o) in out.iter_mut().enumerate() {
                     let xi = &x[i * k..(i + 1) * k];
@@ -172,6 +207,35 @@ impl Kernel {
             Inner::Avx2(isa) => x86_64_avx2::dequant(isa, k, w, dst),
             #[cfg(target_arch = "x86_64")]
             Inner::Avx512(isa) => x86_64_avx512::dequant(isa, k, w, dst),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(isa) => x86_64_avx512::dequant(isa.avx512(), k, w, dst),
+        }
+    }
+
+    /// Packs `x[m, k]` for [`Kernel::tile_gemm`] if this kernel runs the
+    /// prefill of `scheme` on tiles (AMX, int8 / int4 only); `None` means
+    /// dequantized panels + faer.
+    pub(crate) fn pack_tile_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<TileX> {
+        match (self.inner, scheme) {
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), QuantScheme::Int8 { .. } | QuantScheme::Int4 { .. }) => {
+                Some(TileX::Amx(x86_64_amx::pack_x(isa, x, m, k)))
+            }
+            _ => None,
+        }
+    }
+
+    /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every
+    /// activation row packed in `xp` (`out.len()` of them).
+    ///
+    /// # Panics
+    /// If `xp` was not packed by this kernel, or as [`Kernel::gemv`].
+    pub(crate) fn tile_gemm(&self, xp: &TileX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+        match (self.inner, xp) {
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), TileX::Amx(xp)) => x86_64_amx::gemm(isa, xp, w, out),
+            #[allow(unreachable_patterns)]
+            _ => panic!("tile_gemm: activations packed for another kernel"),
         }
     }
 }
@@ -210,7 +274,7 @@ pub fn choose_kernel(forced: Option<&str>) -> Result<Kernel, QuantError> {
         None => Ok(Kernel::best()),
         Some(s) => {
             let kind = KernelKind::parse(s).ok_or_else(|| {
-                QuantError::BadKernel(s.to_string(), "unknown kernel; expected scalar, avx2 or avx512".into())
+                QuantError::BadKernel(s.to_string(), "unknown kernel; expected scalar, avx2, avx512 or amx".into())
             })?;
             Kernel::new(kind).ok_or_else(|| {
                 let avail: Vec<_> = available_kernels().into_iter().map(KernelKind::name).collect();
@@ -254,6 +318,10 @@ mod tests {
         assert_eq!(k.name(QuantScheme::Int8 { group: 0 }), "generic-i8f32-scalar");
         if let Some(k) = Kernel::new(KernelKind::Avx512) {
             assert_eq!(k.name(QuantScheme::Int4 { group: 32 }), "x86_64-i4f32-avx512");
+        }
+        if let Some(k) = Kernel::new(KernelKind::Amx) {
+            assert_eq!(k.name(QuantScheme::Int8 { group: 0 }), "x86_64-i8bf16-amx");
+            assert_eq!(k.name(QuantScheme::F32), "x86_64-f32-avx512");
         }
     }
 }
