@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use avblip_loader::Dtype;
 use avblip_model::OptModel;
 use avblip_model::generate::{GenerationConfig, Prefix, generate};
-use avblip_tensor::quant::{QuantScheme, selected_kernel};
+use avblip_tensor::quant::{Kernel, KernelKind, QuantScheme, selected_kernel};
 use clap::Args;
 use safetensors::tensor::TensorView;
 use serde_json::json;
@@ -239,8 +239,20 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let decode_tok_s = steps as f64 / decode_s;
     let bytes = model.decode_weight_bytes() as f64;
     let scheme = model.scheme();
-    let kernel =
-        if scheme == QuantScheme::F32 { "faer-f32".to_string() } else { selected_kernel()?.name(scheme).to_string() };
+    // The kernels that ran: decode (m = 1 GEMV) and prefill can differ (the amx
+    // kernel's GEMV is the AVX-512 one).
+    let (decode_kernel, prefill_kernel) = if scheme == QuantScheme::F32 {
+        ("faer-f32".to_string(), "faer-f32".to_string())
+    } else {
+        let k = selected_kernel()?;
+        let gemv = if k.kind() == KernelKind::Amx { Kernel::new(KernelKind::Avx512).unwrap_or(k) } else { k };
+        (gemv.name(scheme).to_string(), k.name(scheme).to_string())
+    };
+    let kernel = if decode_kernel == prefill_kernel {
+        decode_kernel.clone()
+    } else {
+        format!("{decode_kernel} (decode), {prefill_kernel} (prefill)")
+    };
     let acc = match a.accuracy_vs.as_deref() {
         None => None,
         Some(r) => {
@@ -259,7 +271,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         }
     };
     let mut report = json!({
-        "shape": a.shape, "quant": scheme.name(), "kernel": kernel, "threads": rayon::current_num_threads(),
+        "shape": a.shape, "quant": scheme.name(), "kernel": kernel, "decode_kernel": decode_kernel,
+        "prefill_kernel": prefill_kernel, "threads": rayon::current_num_threads(),
         "load_s": load_s, "mmap_s": mmap_s, "prefill_tokens": ids.len(), "prefill_s": prefill_s, "prefill_tok_s": ids.len() as f64 / prefill_s,
         "decode_tokens": steps, "num_beams": a.num_beams, "decode_s": decode_s, "decode_tok_s": decode_tok_s,
         "weight_bytes_per_token": bytes, "decode_gb_s": bytes * decode_tok_s / 1e9,

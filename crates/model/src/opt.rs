@@ -14,7 +14,7 @@
 use std::path::Path;
 
 use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
-use avblip_tensor::attention::{AttnDims, Mask, attention_split};
+use avblip_tensor::attention::{AttnDims, Mask, attention_beams, attention_split};
 use avblip_tensor::{Buffer, ops};
 use serde::Deserialize;
 
@@ -424,12 +424,19 @@ impl OptModel {
             lc.write_k(&kv, t, at, h);
             layer.v_proj.forward_into(&a, rows, &mut kv);
             lc.write_v(&kv, t, at, h);
-            for s in 0..b {
-                let (shared, own) = cache.seq(li, s, past + t);
-                let dims = AttnDims { lq: t, lk: past + t, heads, head_dim: hd };
-                let mask = Mask { causal_past: Some(past), key_bias: None };
-                let (qs, out) = (&q[s * t * h..(s + 1) * t * h], &mut ctx[s * t * h..(s + 1) * t * h]);
-                attention_split(qs, shared, cache.shared, own, dims, 1.0, mask, out);
+            if t == 1 && b > 1 {
+                // Beam step: every beam's query over the shared prompt once, then its own keys.
+                let shared = cache.seq(li, 0, past + 1).0;
+                let own: Vec<KvRows<'_>> = (0..b).map(|s| cache.seq(li, s, past + 1).1).collect();
+                attention_beams(&q, shared, cache.shared, &own, past + 1, heads, hd, 1.0, &mut ctx);
+            } else {
+                for s in 0..b {
+                    let (shared, own) = cache.seq(li, s, past + t);
+                    let dims = AttnDims { lq: t, lk: past + t, heads, head_dim: hd };
+                    let mask = Mask { causal_past: Some(past), key_bias: None };
+                    let (qs, out) = (&q[s * t * h..(s + 1) * t * h], &mut ctx[s * t * h..(s + 1) * t * h]);
+                    attention_split(qs, shared, cache.shared, own, dims, 1.0, mask, out);
+                }
             }
             layer.out_proj.forward_into(&ctx, rows, &mut tmp);
             ops::add_inplace(&mut x, &tmp);

@@ -82,6 +82,315 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// What one (query row, head) task reads: the two key/value segments
+/// (see [`attention_split`]) and the score transform.
+struct Keys<'a> {
+    k0: &'a [f32],
+    v0: &'a [f32],
+    n0: usize,
+    k1: &'a [f32],
+    v1: &'a [f32],
+    w: usize,
+    d: usize,
+    scale: f32,
+    key_bias: Option<&'a [f32]>,
+}
+
+impl Keys<'_> {
+    /// Columns of head `h` in logical key row `j`, of K and of V.
+    #[inline(always)]
+    fn row(&self, j: usize, h: usize) -> (&[f32], &[f32]) {
+        let (w, d) = (self.w, self.d);
+        if j < self.n0 {
+            (&self.k0[j * w + h * d..j * w + (h + 1) * d], &self.v0[j * w + h * d..j * w + (h + 1) * d])
+        } else {
+            let r = j - self.n0;
+            (&self.k1[r * w + h * d..r * w + (h + 1) * d], &self.v1[r * w + h * d..r * w + (h + 1) * d])
+        }
+    }
+}
+
+/// [`dot`] with AVX2 intrinsics, bit for bit: the same eight partial sums
+/// (one 8-lane register, multiply then add), the same pairwise reduction
+/// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`, the same scalar tail.
+/// (LLVM vectorizes the portable [`dot`] poorly: 4-lane halves and shuffles.)
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let mut acc = _mm256_setzero_ps();
+    let mut i = 0;
+    while i + 8 <= n {
+        // SAFETY: i + 8 <= n, inside both slices.
+        let (x, y) = unsafe { (_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i))) };
+        acc = _mm256_add_ps(acc, _mm256_mul_ps(x, y));
+        i += 8;
+    }
+    // t = [a0+a4, a1+a5, a2+a6, a3+a7]; u = [t0+t1, ., t2+t3, .]; s = u0 + u2.
+    let t = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps::<1>(acc));
+    let u = _mm_add_ps(t, _mm_shuffle_ps::<0b10_11_00_01>(t, t));
+    let mut s = _mm_cvtss_f32(u) + _mm_cvtss_f32(_mm_movehl_ps(u, u));
+    while i < n {
+        s += a[i] * b[i];
+        i += 1;
+    }
+    s
+}
+
+/// `o[c] += p[t] · V[j0 + t, h][c]` for every key `t` of a block, with AVX2:
+/// the block's keys run innermost over 32 output columns held in registers
+/// (the portable loop stores `o` back after every key). Each `o[c]` still
+/// adds its products in key order, multiply then add, so the result is bit
+/// for bit the portable loop's.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn accumulate_avx2(keys: &Keys<'_>, p: &[f32], j0: usize, h: usize, o: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let d = o.len();
+    let rows: Vec<&[f32]> = (0..p.len()).map(|t| keys.row(j0 + t, h).1).collect();
+    let mut c = 0;
+    while c + 32 <= d {
+        // SAFETY: c + 32 <= d = o.len() = every row's length.
+        unsafe {
+            let op = o.as_mut_ptr().add(c);
+            let mut a = [
+                _mm256_loadu_ps(op),
+                _mm256_loadu_ps(op.add(8)),
+                _mm256_loadu_ps(op.add(16)),
+                _mm256_loadu_ps(op.add(24)),
+            ];
+            for (r, &pt) in rows.iter().zip(p) {
+                let pv = _mm256_set1_ps(pt);
+                let vp = r.as_ptr().add(c);
+                for (u, au) in a.iter_mut().enumerate() {
+                    *au = _mm256_add_ps(*au, _mm256_mul_ps(pv, _mm256_loadu_ps(vp.add(8 * u))));
+                }
+            }
+            for (u, au) in a.iter().enumerate() {
+                _mm256_storeu_ps(op.add(8 * u), *au);
+            }
+        }
+        c += 32;
+    }
+    while c + 8 <= d {
+        // SAFETY: c + 8 <= d.
+        unsafe {
+            let op = o.as_mut_ptr().add(c);
+            let mut a = _mm256_loadu_ps(op);
+            for (r, &pt) in rows.iter().zip(p) {
+                a = _mm256_add_ps(a, _mm256_mul_ps(_mm256_set1_ps(pt), _mm256_loadu_ps(r.as_ptr().add(c))));
+            }
+            _mm256_storeu_ps(op, a);
+        }
+        c += 8;
+    }
+    for (cc, oc) in o.iter_mut().enumerate().skip(c) {
+        for (r, &pt) in rows.iter().zip(p) {
+            *oc += pt * r[cc];
+        }
+    }
+}
+
+/// `o = softmax(scale · qi·K[..n, h]ᵀ + bias) · V[..n, h]` for one query row
+/// and head, online over blocks of [`KEY_BLOCK`] keys. `AVX2` selects
+/// [`dot_avx2`]; it is only instantiated by [`head_avx2`].
+#[inline(always)]
+fn head<const AVX2: bool>(keys: &Keys<'_>, qi: &[f32], h: usize, n: usize, o: &mut [f32]) {
+    let (mut m, mut l) = (f32::NEG_INFINITY, 0.0f32);
+    o.fill(0.0);
+    for j0 in (0..n).step_by(KEY_BLOCK) {
+        head_block::<AVX2>(keys, qi, h, j0, KEY_BLOCK.min(n - j0), (&mut m, &mut l), o);
+    }
+    head_finish(l, o);
+}
+
+/// One block of [`head`]: keys `j0..j0 + nb`, updating the running max `m`,
+/// sum `l` and accumulator `o`. Keys in blocks: scores of a block first, then
+/// one rescale per block and a vectorizable exp over the block (flash-attention
+/// style).
+#[inline(always)]
+fn head_block<const AVX2: bool>(
+    keys: &Keys<'_>,
+    qi: &[f32],
+    h: usize,
+    j0: usize,
+    nb: usize,
+    (m, l): (&mut f32, &mut f32),
+    o: &mut [f32],
+) {
+    let mut scores = [0.0f32; KEY_BLOCK];
+    let sc = &mut scores[..nb];
+    for (t, sj) in sc.iter_mut().enumerate() {
+        let j = j0 + t;
+        let kj = keys.row(j, h).0;
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `head_block::<true>` is only called from `head_avx2` and
+        // `beams_head_avx2`, whose contract is that the CPU supports AVX2.
+        let qk = if AVX2 { unsafe { dot_avx2(qi, kj) } } else { dot(qi, kj) };
+        #[cfg(not(target_arch = "x86_64"))]
+        let qk = dot(qi, kj);
+        *sj = qk * keys.scale + keys.key_bias.map_or(0.0, |b| b[j]);
+    }
+    let bm = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if bm == f32::NEG_INFINITY {
+        return; // every key of the block is masked with -inf: they contribute nothing
+    }
+    if bm > *m {
+        // New running max: rescale what was accumulated so far.
+        let c = exp_f32(*m - bm);
+        *l *= c;
+        o.iter_mut().for_each(|a| *a *= c);
+        *m = bm;
+    }
+    for sj in sc.iter_mut() {
+        *sj = exp_f32(*sj - *m);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        // SAFETY: as for `dot_avx2` above.
+        unsafe { accumulate_avx2(keys, sc, j0, h, o) };
+        for &p in sc.iter() {
+            *l += p;
+        }
+        return;
+    }
+    for (t, &p) in sc.iter().enumerate() {
+        *l += p;
+        for (a, &x) in o.iter_mut().zip(keys.row(j0 + t, h).1) {
+            *a += p * x;
+        }
+    }
+}
+
+#[inline(always)]
+fn head_finish(l: f32, o: &mut [f32]) {
+    if l > 0.0 {
+        let inv = 1.0 / l;
+        o.iter_mut().for_each(|a| *a *= inv);
+    }
+}
+
+/// All sequences of [`attention_beams`] for head `h`: block by block, every
+/// sequence's step on a block before the next block, so the block's shared
+/// keys and values are read from memory once and from L1 for the others.
+#[inline(always)]
+fn beams_head<const AVX2: bool>(keys: &[Keys<'_>], q: &[f32], w: usize, h: usize, n: usize, o: &mut [f32]) {
+    let d = o.len() / keys.len().max(1);
+    let mut state = vec![(f32::NEG_INFINITY, 0.0f32); keys.len()];
+    o.fill(0.0);
+    for j0 in (0..n).step_by(KEY_BLOCK) {
+        for (s, ((ks, (m, l)), os)) in keys.iter().zip(&mut state).zip(o.chunks_exact_mut(d)).enumerate() {
+            let qi = &q[s * w + h * d..s * w + (h + 1) * d];
+            head_block::<AVX2>(ks, qi, h, j0, KEY_BLOCK.min(n - j0), (m, l), os);
+        }
+    }
+    for ((_, l), os) in state.iter().zip(o.chunks_exact_mut(d)) {
+        head_finish(*l, os);
+    }
+}
+
+/// [`beams_head`] compiled with AVX2 enabled.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn beams_head_avx2(keys: &[Keys<'_>], q: &[f32], w: usize, h: usize, n: usize, o: &mut [f32]) {
+    beams_head::<true>(keys, q, w, h, n, o)
+}
+
+/// Decode attention for `b` sequences with one new query each (`q`, `out`:
+/// `[b, heads·head_dim]`), over a shared segment of `n0` keys plus each
+/// sequence's own keys (`own[s]`, `lk − n0` rows; beam search: the prompt
+/// and each beam's generated tokens). Each query sees all `lk` keys. Work is
+/// split by head and every key block is scored for all sequences before the
+/// next, so the shared cache is read from memory once per step rather than
+/// once per sequence; each sequence's result is bit for bit
+/// [`attention_split`]'s (tested).
+///
+/// # Panics
+/// If a slice is shorter than its shape.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_beams(
+    q: &[f32],
+    (k0, v0): (&[f32], &[f32]),
+    n0: usize,
+    own: &[(&[f32], &[f32])],
+    lk: usize,
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
+    let (b, d) = (own.len(), head_dim);
+    let w = heads * d;
+    assert!(n0 <= lk && k0.len() >= n0 * w && v0.len() >= n0 * w, "attention_beams: shared segment too short");
+    assert!(
+        own.iter().all(|(k, v)| k.len() >= (lk - n0) * w && v.len() >= (lk - n0) * w),
+        "attention_beams: own too short"
+    );
+    assert!(q.len() >= b * w && out.len() >= b * w, "attention_beams: q/out shorter than [{b}, {w}]");
+    if b == 0 || w == 0 {
+        return;
+    }
+    let keys: Vec<Keys<'_>> =
+        own.iter().map(|&(k1, v1)| Keys { k0, v0, n0, k1, v1, w, d, scale, key_bias: None }).collect();
+    let avx2 = avx2_available();
+    let one = |h: usize| {
+        let mut o = vec![0.0f32; b * d];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: `avx2_available` detected AVX2 on this CPU.
+            unsafe { beams_head_avx2(&keys, q, w, h, lk, &mut o) };
+            return o;
+        }
+        let _ = avx2;
+        beams_head::<false>(&keys, q, w, h, lk, &mut o);
+        o
+    };
+    let per_head: Vec<Vec<f32>> = if rayon::current_num_threads() == 1 {
+        (0..heads).map(one).collect()
+    } else {
+        (0..heads).into_par_iter().map(one).collect()
+    };
+    for (h, o) in per_head.iter().enumerate() {
+        for (s, os) in o.chunks_exact(d).enumerate() {
+            out[s * w + h * d..s * w + (h + 1) * d].copy_from_slice(os);
+        }
+    }
+}
+
+/// [`head`] compiled with AVX2 enabled: 8-lane vectors for [`dot`]'s eight
+/// partial sums and the value accumulation. The operations are the same
+/// (Rust never contracts a multiply and an add into an FMA), so results are
+/// bit-identical to the baseline build (tested), only faster.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn head_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, n: usize, o: &mut [f32]) {
+    head::<true>(keys, qi, h, n, o)
+}
+
+/// Whether [`head_avx2`] may run here.
+fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Fused attention; see the module docs. Work is split by (query row, head):
 /// each output head-slice is computed by one thread.
 pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, mask: Mask<'_>, out: &mut [f32]) {
@@ -109,6 +418,38 @@ pub fn attention_split(
     mask: Mask<'_>,
     out: &mut [f32],
 ) {
+    attention_impl(q, (k0, v0), n0, (k1, v1), dims, scale, mask, out, avx2_available())
+}
+
+/// [`attention_split`] with the baseline build of the per-head loop only
+/// (for the test that the AVX2 build is bit-identical to it).
+#[doc(hidden)]
+#[allow(clippy::too_many_arguments)]
+pub fn attention_split_baseline(
+    q: &[f32],
+    kv0: (&[f32], &[f32]),
+    n0: usize,
+    kv1: (&[f32], &[f32]),
+    dims: AttnDims,
+    scale: f32,
+    mask: Mask<'_>,
+    out: &mut [f32],
+) {
+    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, false)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn attention_impl(
+    q: &[f32],
+    (k0, v0): (&[f32], &[f32]),
+    n0: usize,
+    (k1, v1): (&[f32], &[f32]),
+    dims: AttnDims,
+    scale: f32,
+    mask: Mask<'_>,
+    out: &mut [f32],
+    avx2: bool,
+) {
     let AttnDims { lq, heads, head_dim: d, .. } = dims;
     let w = heads * d;
     assert!(n0 <= dims.lk, "attention: {n0} shared keys of {}", dims.lk);
@@ -122,58 +463,18 @@ pub fn attention_split(
     if lq == 0 || w == 0 {
         return;
     }
+    let keys = Keys { k0, v0, n0, k1, v1, w, d, scale, key_bias: mask.key_bias };
     let one = |(idx, o): (usize, &mut [f32])| {
         let (i, h) = (idx / heads, idx % heads);
         let qi = &q[i * w + h * d..i * w + (h + 1) * d];
-        let (mut m, mut l) = (f32::NEG_INFINITY, 0.0f32);
-        o.fill(0.0);
         let n = dims.visible(&mask, i);
-        // Keys in blocks: scores of a block first, then one rescale per block
-        // and a vectorizable exp over the block (flash-attention style).
-        let mut scores = [0.0f32; KEY_BLOCK];
-        for j0 in (0..n).step_by(KEY_BLOCK) {
-            let nb = KEY_BLOCK.min(n - j0);
-            let sc = &mut scores[..nb];
-            for (t, sj) in sc.iter_mut().enumerate() {
-                let j = j0 + t;
-                let kj = if j < n0 {
-                    &k0[j * w + h * d..j * w + (h + 1) * d]
-                } else {
-                    &k1[(j - n0) * w + h * d..(j - n0) * w + (h + 1) * d]
-                };
-                *sj = dot(qi, kj) * scale + mask.key_bias.map_or(0.0, |b| b[j]);
-            }
-            let bm = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            if bm == f32::NEG_INFINITY {
-                continue; // every key of the block is masked with -inf: they contribute nothing
-            }
-            if bm > m {
-                // New running max: rescale what was accumulated so far.
-                let c = exp_f32(m - bm);
-                l *= c;
-                o.iter_mut().for_each(|a| *a *= c);
-                m = bm;
-            }
-            for sj in sc.iter_mut() {
-                *sj = exp_f32(*sj - m);
-            }
-            for (t, &p) in sc.iter().enumerate() {
-                let j = j0 + t;
-                l += p;
-                let vj = if j < n0 {
-                    &v0[j * w + h * d..j * w + (h + 1) * d]
-                } else {
-                    &v1[(j - n0) * w + h * d..(j - n0) * w + (h + 1) * d]
-                };
-                for (a, &x) in o.iter_mut().zip(vj) {
-                    *a += p * x;
-                }
-            }
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: `avx2_available` detected AVX2 on this CPU.
+            return unsafe { head_avx2(&keys, qi, h, n, o) };
         }
-        if l > 0.0 {
-            let inv = 1.0 / l;
-            o.iter_mut().for_each(|a| *a *= inv);
-        }
+        let _ = avx2;
+        head::<false>(&keys, qi, h, n, o)
     };
     let out = &mut out[..lq * w];
     if rayon::current_num_threads() == 1 || lq * heads == 1 {

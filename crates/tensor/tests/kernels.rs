@@ -1,7 +1,9 @@
 //! Every kernel against its scalar reference twin, over awkward sizes.
 
 use avblip_tensor::ThreadPool;
-use avblip_tensor::attention::{AttnDims, Mask, attention, attention_ref, attention_split};
+use avblip_tensor::attention::{
+    AttnDims, Mask, attention, attention_beams, attention_ref, attention_split, attention_split_baseline,
+};
 use avblip_tensor::matmul::{COL_BLOCK, linear, linear_ref};
 use avblip_tensor::ops::*;
 
@@ -139,6 +141,49 @@ fn split_keys_are_bitwise_the_concatenation() {
                 got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
                 "lq {lq} lk {lk}: split at {n0} differs"
             );
+            // The baseline (SSE2) build of the per-head loop gives the same bits as the AVX2 one.
+            let mut base = vec![0.0; lq * w];
+            attention_split_baseline(&q, (k0, v0), n0, (k1, v1), dims, 0.3, mask, &mut base);
+            assert!(
+                base.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "lq {lq} lk {lk}: baseline build differs at split {n0}"
+            );
+        }
+    }
+}
+
+#[test]
+fn beams_attention_is_bitwise_per_sequence_attention() {
+    // Decode with b beams: a shared prompt of n0 keys plus each beam's own keys.
+    let (p1, p2) = (ThreadPool::new(1).unwrap(), ThreadPool::new(2).unwrap());
+    let mut rng = Rng(11);
+    let (heads, d) = (4, 20);
+    let w = heads * d;
+    for (b, n0, own) in [(5usize, 70usize, 3usize), (2, 64, 0), (3, 0, 9), (4, 130, 1)] {
+        let lk = n0 + own;
+        let q = rng.vec(b * w);
+        let (k0, v0) = (rng.vec(n0 * w), rng.vec(n0 * w));
+        let owns: Vec<(Vec<f32>, Vec<f32>)> = (0..b).map(|_| (rng.vec(own * w), rng.vec(own * w))).collect();
+        let views: Vec<(&[f32], &[f32])> = owns.iter().map(|(k, v)| (&k[..], &v[..])).collect();
+        let mut want = vec![0.0; b * w];
+        for (s, (k1, v1)) in views.iter().enumerate() {
+            let dims = AttnDims { lq: 1, lk, heads, head_dim: d };
+            let mask = Mask { causal_past: Some(lk - 1), key_bias: None };
+            attention_split(
+                &q[s * w..(s + 1) * w],
+                (&k0, &v0),
+                n0,
+                (k1, v1),
+                dims,
+                0.2,
+                mask,
+                &mut want[s * w..(s + 1) * w],
+            );
+        }
+        for pool in [&p1, &p2] {
+            let mut got = vec![0.0; b * w];
+            pool.install(|| attention_beams(&q, (&k0, &v0), n0, &views, lk, heads, d, 0.2, &mut got));
+            assert!(got.iter().zip(&want).all(|(a, c)| a.to_bits() == c.to_bits()), "b {b} n0 {n0} own {own}");
         }
     }
 }
