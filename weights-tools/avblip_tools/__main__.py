@@ -10,6 +10,7 @@
   kitchen           --out DIR [--seed 0] [--videos N] [--preset small|full] | --check | --out DIR --probe
                                                                  synthetic kitchen benchmark (avblip_tools/kitchen.py)
   train lm|stage2|sample|check-prefix ...                        training (avblip_tools/train.py; torchrun-ready)
+  reproduce [--out DIR] ...                                      the ablation table end to end -> docs/results.md
   convert-lavis     --checkpoint X.pth --opt DIR --out DIR2 | --self-test
                                                                  LAVIS Blip2OPT -> HF Blip2 (avblip_tools/convert_lavis.py)
 
@@ -105,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
 
     _add_convert_lavis_parser(commands)
 
+    from .reproduce import add_parser as _add_reproduce_parser
+
+    _add_reproduce_parser(commands)
+
     args = parser.parse_args(argv)
 
     if args.command == "golden":
@@ -153,6 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         from .kitchen import cli_main
 
         return cli_main(args)
+
+    if args.command == "reproduce":
+        from .reproduce import cli_main as _reproduce_main
+
+        return _reproduce_main(args)
 
     if args.command == "scan-seeds":
         from .golden_opt import scan_seeds

@@ -1,6 +1,6 @@
 """Training for AVBLIP (docs/avblip-format.md; ARCH_SPEC §6): LM pretraining, stage 1, stage 2, DDP-ready.
 
-  python -m avblip_tools train lm     --data DIR --out DIR [--preset tiny|small] [--epochs N] ...
+  python -m avblip_tools train lm     --data DIR --out DIR [--preset tiny|small] [--epochs N] [--docs clip --pos-offset --doc-prompts --vocab-sample N] ...
   python -m avblip_tools train stage2 --data DIR --lm LMDIR --out DIR --task actions|confirmation|multitask
                                       [--context SPEC] [--text none|sub|desc|subdesc] [--preset tiny|small|paper]
                                       [--bert BERTDIR] [--init-from S1/stage1.pt] [--epochs N] [--lr LR] ...
@@ -172,8 +172,10 @@ def train_lm(args) -> int:
     tok = load_opt_tokenizer()
     cfg = lm_config(args.preset, hidden_size=args.hidden, num_hidden_layers=args.layers)
     corpus = Path(args.corpus) if args.corpus else Path(args.data) / "corpus.txt"
-    seqs = read_corpus(corpus, tok, cfg.max_position_embeddings)
     rnd = random.Random(args.seed)
+    if args.docs == "clip":
+        return _train_lm_docs(args, cfg, tok, rnd, rank, world)
+    seqs = read_corpus(corpus, tok, cfg.max_position_embeddings)
     if not (args.pack and args.pack_in_order):
         rnd.shuffle(seqs)
     if args.pack:
@@ -269,6 +271,172 @@ def train_lm(args) -> int:
                 print(f"  sample {line!r} -> {tok.decode(g[0], skip_special_tokens=True)!r}")
         print(f"[train lm] saved {out}")
     dist_cleanup(world)
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# LM pretraining on clip documents (the stage-2 layout without the queries), random position offsets
+
+
+def clip_documents(data_dir, tok, rnd, text_max_tokens=96, gaps=(8, 16), targets=("actions", "sentence"),
+                   split="train", prompts=False):
+    """Training-split clips -> documents [T ; (gap) ; BOS ; target ; "\n"] with T = avblip_ref.clip_text over a
+    random subset of {subtitle, description} (none / sub / desc / sub+desc, uniformly), truncated as the engine's
+    text conditioning. The gap (a jump of the position ids, no tokens) stands for the 8/16 query positions stage 2
+    puts between T and BOS. prompts=True puts the task prompt after BOS ("actions:" / "confirm:", as stage 2
+    --task-prompts does), so the output format is set by the prompt. Returns [(ids, n_text, gap, n_given)]; labels
+    later cover the target and its "\n" (BOS + prompt, n_given tokens, are given) and T after its
+    first token (not the T->BOS transition)."""
+    from .avblip_ref import clip_text
+
+    d = Path(data_dir)
+    choices = [[], ["subtitle"], ["description"], ["subtitle", "description"]]
+    docs = []
+    for vid in json.loads((d / "splits.json").read_text(encoding="utf-8"))[split]:
+        side = json.loads((d / f"{vid}.json").read_text(encoding="utf-8"))
+        for ann in side["annotations"]:
+            for key in targets:
+                tgt = ann.get(key)
+                if not isinstance(tgt, str) or not tgt:
+                    continue
+                src = choices[rnd.randrange(len(choices))]
+                text = clip_text(ann, src)
+                t = tok(text, add_special_tokens=False).input_ids[:text_max_tokens] if text else []
+                pr = tok(MULTITASK_PROMPTS["actions" if key == "actions" else "confirmation"],
+                         add_special_tokens=False).input_ids if prompts else []
+                y = [BOS] + pr + tok(tgt, add_special_tokens=False).input_ids + [NEWLINE]
+                docs.append((t + y, len(t), rnd.choice(gaps), 1 + len(pr)))
+    return docs
+
+
+def _train_lm_docs(args, cfg, tok, rnd, rank, world) -> int:
+    """`train lm --docs clip`: documents from clip_documents, every position id shifted by a random p0 in
+    [0, max_pos - span - reserve] (span = tokens + gap), so all position embeddings are trained on normal text and
+    the model becomes ~position-invariant (stage 2 puts the target after T and the queries, at inference positions
+    0..L-1). Optional sampled softmax (--vocab-sample N): logits over the ids the corpus uses + N random other ids per
+    batch (the LM head over 50272 rows is ~95 % of a tiny OPT's cost); the other rows only ever get pushed down."""
+    from transformers import OPTForCausalLM
+
+    maxp = cfg.max_position_embeddings
+    docs = clip_documents(args.data, tok, rnd, text_max_tokens=args.text_max_tokens, prompts=args.doc_prompts)
+    rnd.shuffle(docs)
+    n_val = max(1, len(docs) // 50)
+    val, tr = docs[:n_val], docs[n_val:]
+    used = sorted({i for d in docs for i in d[0]} | {PAD, BOS, NEWLINE})
+    lm = OPTForCausalLM(cfg)
+    lm.train()
+    nparam = sum(p.numel() for p in lm.parameters())
+    log(rank, f"[train lm] clip documents from {args.data} (train split): {len(tr)} train / {len(val)} held-out, "
+              f"{sum(len(d[0]) for d in tr)} tokens, {len(used)} distinct ids; position offsets "
+              f"{'random' if args.pos_offset else 'none'}; sampled softmax {args.vocab_sample or 'off'}; "
+              f"OPT {cfg.hidden_size}x{cfg.num_hidden_layers}, {nparam / 1e6:.2f}M params")
+    used_t = torch.tensor(used, dtype=torch.long)
+    used_mask = torch.zeros(VOCAB_ROWS, dtype=torch.bool)
+    used_mask[used_t] = True
+    others = torch.nonzero(~used_mask).flatten()
+    opt = torch.optim.AdamW(lm.parameters(), lr=args.lr, weight_decay=0.01)
+    steps_per_epoch = len(tr) // args.batch_size
+    total = steps_per_epoch * args.epochs
+    reserve = args.reserve_positions
+    g = torch.Generator().manual_seed(args.seed)
+
+    def batch_tensors(b, offsets=True):
+        L = max(len(d[0]) for d in b)
+        ids = torch.full((len(b), L), PAD, dtype=torch.long)
+        att = torch.zeros((len(b), L), dtype=torch.long)
+        pos = torch.zeros((len(b), L), dtype=torch.long)
+        lab = torch.full((len(b), L), -100, dtype=torch.long)
+        for i, (s_, nt, gap, ng) in enumerate(b):
+            n = len(s_)
+            ids[i, :n] = torch.tensor(s_)
+            att[i, :n] = 1
+            span = n + gap
+            p0 = rnd.randint(0, max(0, maxp - span - reserve)) if offsets and args.pos_offset else 0
+            pp = torch.arange(n) + p0
+            pp[nt:] += gap
+            pos[i, :n] = pp
+            pos[i, n:] = pp[-1]
+            lab[i, :n] = ids[i, :n]
+            if nt:
+                lab[i, 0] = -100  # first text token: nothing before it
+            lab[i, nt:nt + ng] = -100  # BOS (+ prompt) given (stage 2: the queries/prefix come before it)
+        return ids, att, pos, lab
+
+    def loss_of(ids, att, pos, lab, sampled):
+        h = lm.model.decoder(input_ids=ids, attention_mask=att, position_ids=pos).last_hidden_state
+        h, y = h[:, :-1], lab[:, 1:]
+        sel = y != -100
+        hs, ys = h[sel], y[sel]
+        W = lm.get_output_embeddings().weight
+        if not sampled:
+            return F.cross_entropy(lm.lm_head(hs).float(), ys), int(sel.sum())
+        neg = others[torch.randperm(len(others), generator=g)[:args.vocab_sample]]
+        cols = torch.cat([used_t, neg])
+        remap = torch.full((VOCAB_ROWS,), -1, dtype=torch.long)
+        remap[cols] = torch.arange(len(cols))
+        return F.cross_entropy(hs @ W[cols].T, remap[ys]), int(sel.sum())
+
+    step, t0, hist = 0, time.time(), []
+    for ep in range(args.epochs):
+        order = list(range(len(tr)))
+        random.Random(args.seed * 1000 + ep).shuffle(order)
+        chunk = args.batch_size * 50
+        batches = []
+        for c in range(0, len(order) - args.batch_size + 1, chunk):
+            part = sorted(order[c:c + chunk], key=lambda i: len(tr[i][0]))
+            batches += [part[j:j + args.batch_size] for j in range(0, len(part) - args.batch_size + 1, args.batch_size)]
+        random.Random(ep).shuffle(batches)
+        run = []
+        for bi, b in enumerate(batches):
+            for gr in opt.param_groups:
+                gr["lr"] = lr_at(step, total, args.lr, args.warmup)
+            loss, _ = loss_of(*batch_tensors([tr[i] for i in b]), sampled=bool(args.vocab_sample))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(lm.parameters(), 1.0)
+            opt.step()
+            step += 1
+            run.append(loss.item())
+            if rank == 0 and (bi + 1) % args.log_every == 0:
+                print(f"  ep {ep + 1} step {bi + 1}/{len(batches)} loss {sum(run[-args.log_every:]) / args.log_every:.4f}"
+                      f" ({time.time() - t0:.0f}s)", flush=True)
+        lm.eval()
+        with torch.no_grad():
+            res = {}
+            for name, offs in (("p0=0", False), ("random p0", True)):
+                vl, vn = 0.0, 0
+                for j in range(0, len(val), 64):
+                    l_, n = loss_of(*batch_tensors(val[j:j + 64], offsets=offs), sampled=False)
+                    vl += l_.item() * n
+                    vn += n
+                res[name] = vl / max(1, vn)
+        lm.train()
+        rec = {"epoch": ep + 1, "train_loss": sum(run) / max(1, len(run)), "heldout_loss_full_softmax": res,
+               "seconds": round(time.time() - t0, 1)}
+        hist.append(rec)
+        log(rank, f"[train lm] epoch {ep + 1}: train {rec['train_loss']:.4f} held-out (full softmax) "
+                  + ", ".join(f"{k} {v:.4f}" for k, v in res.items()) + f" ({rec['seconds']:.0f}s)")
+    out = Path(args.out)
+    lm.eval()
+    for p in lm.parameters():
+        p.requires_grad_(False)
+    out.mkdir(parents=True, exist_ok=True)
+    lm.save_pretrained(str(out))
+    tok.save_pretrained(str(out))
+    (out / "train_log.json").write_text(json.dumps({"args": vars(args), "history": hist}, indent=1, default=str))
+    with torch.no_grad():
+        pr = {k: tok(v, add_special_tokens=False).input_ids if args.doc_prompts else []
+              for k, v in MULTITASK_PROMPTS.items()}
+        for line, task in [("", "actions"), ("", "confirmation"),
+                           ("okay now put the fish on the towel\nA person places the fish on the paper towel.",
+                            "actions"),
+                           ("okay now put the fish on the towel\nA person places the fish on the paper towel.",
+                            "confirmation")]:
+            ids = tok(line, add_special_tokens=False).input_ids if line else []
+            ids = torch.tensor([ids + [BOS] + pr[task]])
+            gg = lm.generate(ids, max_new_tokens=30, do_sample=False, eos_token_id=NEWLINE, pad_token_id=PAD)
+            print(f"  sample {line!r} [{task}] -> {tok.decode(gg[0, ids.shape[1]:], skip_special_tokens=True)!r}")
+    print(f"[train lm] saved {out} ({time.time() - t0:.0f}s)")
     return 0
 
 
@@ -393,10 +561,20 @@ def batched_prefix(model, videos, samples, context_spec=None) -> list[torch.Tens
 class Stage2Loss(nn.Module):
     """forward(samples) -> (mean CE over target tokens, number of target tokens). Wrapped by DDP when distributed."""
 
-    def __init__(self, model, videos):
+    def __init__(self, model, videos, vocab_used=None, vocab_sample=0, seed=0):
         super().__init__()
         self.model = model
         self.videos = videos
+        # sampled softmax for training (None = full vocabulary): the ids the targets use + vocab_sample others per
+        # batch; evaluation losses always use the full softmax (self.full = True)
+        self.full = True
+        self.vocab_sample = vocab_sample
+        if vocab_used is not None:
+            self.used = torch.tensor(sorted(set(vocab_used)), dtype=torch.long)
+            m = torch.ones(VOCAB_ROWS, dtype=torch.bool)
+            m[self.used] = False
+            self.others = torch.nonzero(m).flatten()
+            self.gen = torch.Generator().manual_seed(seed)
 
     def forward(self, samples):
         m = self.model
@@ -419,8 +597,15 @@ class Stage2Loss(nn.Module):
         h = m.language_model.model.decoder(inputs_embeds=x, attention_mask=att, position_ids=pos).last_hidden_state
         h, y = h[:, :-1], lab[:, 1:]
         sel = y != -100
-        logits = m.language_model.lm_head(h[sel])
-        return F.cross_entropy(logits.float(), y[sel]), int(sel.sum())
+        if self.full or not hasattr(self, "used"):
+            logits = m.language_model.lm_head(h[sel])
+            return F.cross_entropy(logits.float(), y[sel]), int(sel.sum())
+        neg = self.others[torch.randperm(len(self.others), generator=self.gen)[:self.vocab_sample]]
+        cols = torch.cat([self.used, neg])
+        remap = torch.full((VOCAB_ROWS,), -1, dtype=torch.long)
+        remap[cols] = torch.arange(len(cols))
+        W = m.language_model.get_output_embeddings().weight
+        return F.cross_entropy((h[sel] @ W[cols].T).float(), remap[y[sel]]), int(sel.sum())
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -457,7 +642,8 @@ def stage2_config(args, lm) -> dict:
     tc["eos_token_id"] = NEWLINE
     return {
         "model_type": "avblip", "avblip_format_version": 1, "task": args.task,
-        "task_prompts": dict(MULTITASK_PROMPTS if args.task == "multitask" else SINGLE_TASK_PROMPTS),
+        "task_prompts": dict(MULTITASK_PROMPTS if args.task == "multitask" or getattr(args, "task_prompts", False)
+                             else SINGLE_TASK_PROMPTS),
         "num_query_tokens": p["num_query_tokens"], "encoder_hidden_size": p["encoder_hidden_size"],
         "modalities": {"video_dim": 1024, "image_dim": 768, "audio_dim": 768, "subtitle_dim": 300},
         "encoder_layer_norm_eps": 1e-5, "qformer_config": qc, "context": ctx,
@@ -611,7 +797,13 @@ def train_stage2(args) -> int:
               f"{len(train_v)} train videos / {len(tr)} samples, {len(va)} validation samples "
               f"(loaded in {time.time() - t_load:.1f}s); {ntrain / 1e6:.2f}M trainable params"
               + (f"; {nb} Q-former tensors from BERT {args.bert}" if args.bert else ""))
-    lossmod = Stage2Loss(model, train_v)
+    used = None
+    if args.vocab_sample:
+        used = {i for s_ in tr for i in s_["target_ids"]} | {BOS, NEWLINE, PAD}
+        log(rank, f"[train stage2] sampled softmax: {len(used)} target ids + {args.vocab_sample} others per batch "
+                  f"(validation loss: full softmax)")
+    lossmod = Stage2Loss(model, train_v, used, args.vocab_sample, args.seed)
+    lossmod.full = used is None
     vallossmod = Stage2Loss(model, val_v)
     fwd = lossmod
     if world > 1:
@@ -1035,6 +1227,15 @@ def add_parser(commands) -> None:
     p.add_argument("--pack-in-order", action="store_true", help="pack consecutive corpus lines (kitchen corpus.txt "
                                                                    "keeps a clip's actions/sentence/description/subtitle"
                                                                    " together) instead of shuffled ones")
+    p.add_argument("--docs", choices=["lines", "clip"], default="lines",
+                   help="lines: corpus.txt, one line per sequence (or --pack); clip: training-split clip documents "
+                        "[subtitle/description (random subset) ; gap ; BOS ; actions|sentence ; \\n]")
+    p.add_argument("--pos-offset", action="store_true", help="(--docs clip) random position offset per sequence")
+    p.add_argument("--doc-prompts", action="store_true", help="(--docs clip) task prompt after BOS ('actions:' / "
+                                                                "'confirm:'), for stage 2 --task-prompts")
+    p.add_argument("--vocab-sample", type=int, default=0, help="(--docs clip) sampled softmax: corpus ids + N others")
+    p.add_argument("--text-max-tokens", type=int, default=96, help="(--docs clip) text truncation (stage-2 preset)")
+    p.add_argument("--reserve-positions", type=int, default=32, help="(--docs clip) keep p0 + span <= max_pos - N")
     common(p)
 
     p = sub.add_parser("stage2", help="stage-2 generative training of an AvblipModel (frozen OPT)")
@@ -1058,6 +1259,10 @@ def add_parser(commands) -> None:
     p.add_argument("--lm-dropout", action="store_true", help="keep the frozen OPT in train mode (LAVIS)")
     p.add_argument("--samples", type=int, default=3, help="greedy samples on validation clips at the end")
     p.add_argument("--init-from", help="stage-1 checkpoint (train stage1 output stage1.pt)")
+    p.add_argument("--task-prompts", action="store_true", help="single-task models get the task prompt too "
+                                                                 "('actions:' / 'confirm:', labels masked as LAVIS)")
+    p.add_argument("--vocab-sample", type=int, default=0, help="sampled softmax in training: target ids + N others "
+                                                                 "per batch (0 = full 50272-way softmax)")
     common(p)
 
     p = sub.add_parser("stage1", help="stage-1 ITC/ITM/ITG training of the current-clip Q-former (ARCH_SPEC 6.1)")
