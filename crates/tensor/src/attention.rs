@@ -278,33 +278,98 @@ fn head_finish(l: f32, o: &mut [f32]) {
     }
 }
 
-/// All sequences of [`attention_beams`] for head `h`: block by block, every
-/// sequence's step on a block before the next block, so the block's shared
-/// keys and values are read from memory once and from L1 for the others.
+/// Queries `0..n_q` of head `h`, key block outer and query inner, so a block's
+/// keys and values are read from memory once and from L1 for every other
+/// query. Query `i` uses `keys[i]` when `per_query` (beams: each has its own
+/// segment), else `keys[0]`; it sees `n(i)` keys and writes
+/// `o[i·d..(i+1)·d]`. Each query runs exactly [`head`]'s operations in the
+/// same order, so results are bit-identical to the query alone.
 #[inline(always)]
-fn beams_head<const AVX2: bool>(keys: &[Keys<'_>], q: &[f32], w: usize, h: usize, n: usize, o: &mut [f32]) {
-    let d = o.len() / keys.len().max(1);
-    let mut state = vec![(f32::NEG_INFINITY, 0.0f32); keys.len()];
+fn queries_head<const AVX2: bool>(
+    keys: &[Keys<'_>],
+    per_query: bool,
+    q: &[f32],
+    w: usize,
+    h: usize,
+    n: &dyn Fn(usize) -> usize,
+    o: &mut [f32],
+) {
+    let d = keys[0].d;
+    let n_q = o.len() / d.max(1);
+    let mut state = vec![(f32::NEG_INFINITY, 0.0f32); n_q];
+    let n_max = (0..n_q).map(n).max().unwrap_or(0);
     o.fill(0.0);
-    for j0 in (0..n).step_by(KEY_BLOCK) {
-        for (s, ((ks, (m, l)), os)) in keys.iter().zip(&mut state).zip(o.chunks_exact_mut(d)).enumerate() {
-            let qi = &q[s * w + h * d..s * w + (h + 1) * d];
-            head_block::<AVX2>(ks, qi, h, j0, KEY_BLOCK.min(n - j0), (m, l), os);
+    for j0 in (0..n_max).step_by(KEY_BLOCK) {
+        for (i, ((m, l), oi)) in state.iter_mut().zip(o.chunks_exact_mut(d)).enumerate() {
+            let ni = n(i);
+            if j0 >= ni {
+                continue;
+            }
+            let ks = &keys[if per_query { i } else { 0 }];
+            let qi = &q[i * w + h * d..i * w + (h + 1) * d];
+            head_block::<AVX2>(ks, qi, h, j0, KEY_BLOCK.min(ni - j0), (m, l), oi);
         }
     }
-    for ((_, l), os) in state.iter().zip(o.chunks_exact_mut(d)) {
-        head_finish(*l, os);
+    for ((_, l), oi) in state.iter().zip(o.chunks_exact_mut(d)) {
+        head_finish(*l, oi);
     }
 }
 
-/// [`beams_head`] compiled with AVX2 enabled.
+/// [`queries_head`] compiled with AVX2 enabled.
 ///
 /// # Safety
 /// The CPU must support AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn beams_head_avx2(keys: &[Keys<'_>], q: &[f32], w: usize, h: usize, n: usize, o: &mut [f32]) {
-    beams_head::<true>(keys, q, w, h, n, o)
+unsafe fn queries_head_avx2(
+    keys: &[Keys<'_>],
+    per_query: bool,
+    q: &[f32],
+    w: usize,
+    h: usize,
+    n: &dyn Fn(usize) -> usize,
+    o: &mut [f32],
+) {
+    queries_head::<true>(keys, per_query, q, w, h, n, o)
+}
+
+/// Runs [`queries_head`] for every head (in parallel over heads) and
+/// scatters each head's `[n_q, d]` block into `out` (`[n_q, heads·d]`).
+#[allow(clippy::too_many_arguments)]
+fn all_heads(
+    keys: &[Keys<'_>],
+    per_query: bool,
+    q: &[f32],
+    n_q: usize,
+    heads: usize,
+    n: &(dyn Fn(usize) -> usize + Sync),
+    out: &mut [f32],
+    avx2: bool,
+) {
+    let d = keys[0].d;
+    let w = heads * d;
+    let one = |h: usize| {
+        let mut o = vec![0.0f32; n_q * d];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: the caller passes `avx2` only when `avx2_available()`.
+            unsafe { queries_head_avx2(keys, per_query, q, w, h, n, &mut o) };
+            return o;
+        }
+        let _ = avx2;
+        queries_head::<false>(keys, per_query, q, w, h, n, &mut o);
+        o
+    };
+    let per_head: Vec<Vec<f32>> = if rayon::current_num_threads() == 1 || heads == 1 {
+        (0..heads).map(one).collect()
+    } else {
+        (0..heads).into_par_iter().map(one).collect()
+    };
+    for (h, o) in per_head.iter().enumerate() {
+        for (i, oi) in o.chunks_exact(d).enumerate() {
+            out[i * w + h * d..i * w + (h + 1) * d].copy_from_slice(oi);
+        }
+    }
 }
 
 /// Decode attention for `b` sequences with one new query each (`q`, `out`:
@@ -343,29 +408,7 @@ pub fn attention_beams(
     }
     let keys: Vec<Keys<'_>> =
         own.iter().map(|&(k1, v1)| Keys { k0, v0, n0, k1, v1, w, d, scale, key_bias: None }).collect();
-    let avx2 = avx2_available();
-    let one = |h: usize| {
-        let mut o = vec![0.0f32; b * d];
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: `avx2_available` detected AVX2 on this CPU.
-            unsafe { beams_head_avx2(&keys, q, w, h, lk, &mut o) };
-            return o;
-        }
-        let _ = avx2;
-        beams_head::<false>(&keys, q, w, h, lk, &mut o);
-        o
-    };
-    let per_head: Vec<Vec<f32>> = if rayon::current_num_threads() == 1 {
-        (0..heads).map(one).collect()
-    } else {
-        (0..heads).into_par_iter().map(one).collect()
-    };
-    for (h, o) in per_head.iter().enumerate() {
-        for (s, os) in o.chunks_exact(d).enumerate() {
-            out[s * w + h * d..s * w + (h + 1) * d].copy_from_slice(os);
-        }
-    }
+    all_heads(&keys, true, q, b, heads, &|_| lk, out, avx2_available());
 }
 
 /// [`head`] compiled with AVX2 enabled: 8-lane vectors for [`dot`]'s eight
@@ -418,7 +461,7 @@ pub fn attention_split(
     mask: Mask<'_>,
     out: &mut [f32],
 ) {
-    attention_impl(q, (k0, v0), n0, (k1, v1), dims, scale, mask, out, avx2_available())
+    attention_impl(q, (k0, v0), n0, (k1, v1), dims, scale, mask, out, avx2_available(), false)
 }
 
 /// [`attention_split`] with the baseline build of the per-head loop only
@@ -435,7 +478,25 @@ pub fn attention_split_baseline(
     mask: Mask<'_>,
     out: &mut [f32],
 ) {
-    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, false)
+    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, false, false)
+}
+
+/// [`attention_split`] computed one (query row, head) task at a time (each
+/// query reads its keys itself), the layout before queries were blocked per
+/// head; for the test that blocking changes no bit.
+#[doc(hidden)]
+#[allow(clippy::too_many_arguments)]
+pub fn attention_split_per_row(
+    q: &[f32],
+    kv0: (&[f32], &[f32]),
+    n0: usize,
+    kv1: (&[f32], &[f32]),
+    dims: AttnDims,
+    scale: f32,
+    mask: Mask<'_>,
+    out: &mut [f32],
+) {
+    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, avx2_available(), true)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -449,6 +510,7 @@ fn attention_impl(
     mask: Mask<'_>,
     out: &mut [f32],
     avx2: bool,
+    per_row: bool,
 ) {
     let AttnDims { lq, heads, head_dim: d, .. } = dims;
     let w = heads * d;
@@ -464,6 +526,10 @@ fn attention_impl(
         return;
     }
     let keys = Keys { k0, v0, n0, k1, v1, w, d, scale, key_bias: mask.key_bias };
+    if !per_row {
+        all_heads(&[keys], false, q, lq, heads, &|i| dims.visible(&mask, i), &mut out[..lq * w], avx2);
+        return;
+    }
     let one = |(idx, o): (usize, &mut [f32])| {
         let (i, h) = (idx / heads, idx % heads);
         let qi = &q[i * w + h * d..i * w + (h + 1) * d];

@@ -3,6 +3,7 @@
 use avblip_tensor::ThreadPool;
 use avblip_tensor::attention::{
     AttnDims, Mask, attention, attention_beams, attention_ref, attention_split, attention_split_baseline,
+    attention_split_per_row,
 };
 use avblip_tensor::matmul::{COL_BLOCK, linear, linear_ref};
 use avblip_tensor::ops::*;
@@ -184,6 +185,34 @@ fn beams_attention_is_bitwise_per_sequence_attention() {
             let mut got = vec![0.0; b * w];
             pool.install(|| attention_beams(&q, (&k0, &v0), n0, &views, lk, heads, d, 0.2, &mut got));
             assert!(got.iter().zip(&want).all(|(a, c)| a.to_bits() == c.to_bits()), "b {b} n0 {n0} own {own}");
+        }
+    }
+}
+
+#[test]
+fn query_blocking_changes_no_bit() {
+    // Queries blocked per head (key block outer, query inner) against one
+    // task per (query, head): causal prefill with a cache, key-bias masks
+    // (Q-former), cross-attention; 1 and 2 threads.
+    let (p1, p2) = (ThreadPool::new(1).unwrap(), ThreadPool::new(2).unwrap());
+    let mut rng = Rng(21);
+    for (lq, lk, heads, d, causal, bias) in [
+        (300usize, 300usize, 4usize, 20usize, true, false),
+        (7, 90, 3, 16, true, false),
+        (32, 32, 4, 16, false, true),
+        (32, 100, 2, 64, false, false),
+    ] {
+        let w = heads * d;
+        let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
+        let kb: Vec<f32> = (0..lk).map(|j| if j % 5 == 3 { -10000.0 } else { 0.0 }).collect();
+        let dims = AttnDims { lq, lk, heads, head_dim: d };
+        let mask = Mask { causal_past: causal.then(|| lk - lq), key_bias: bias.then_some(&kb[..]) };
+        let mut want = vec![0.0; lq * w];
+        attention_split_per_row(&q, (&k, &v), lk, (&[], &[]), dims, 0.3, mask, &mut want);
+        for pool in [&p1, &p2] {
+            let mut got = vec![0.0; lq * w];
+            pool.install(|| attention(&q, &k, &v, dims, 0.3, mask, &mut got));
+            assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "lq {lq} lk {lk} heads {heads}");
         }
     }
 }
