@@ -615,7 +615,6 @@ impl KvCache {
                 for (shared, bufs) in [(&mut l.shared_k, &mut l.k), (&mut l.shared_v, &mut l.v)] {
                     let mut b = std::mem::take(&mut bufs[0]);
                     b.truncate(len * w);
-                    b.shrink_to_fit();
                     *shared = b;
                     *bufs = vec![vec![0.0; own]; origin.len()];
                 }

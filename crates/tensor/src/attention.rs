@@ -434,10 +434,9 @@ fn avx2_available() -> bool {
     false
 }
 
-/// Fused attention; see the module docs. Work is split by (query row, head):
-/// each output head-slice is computed by one thread.
+/// Fused attention; see the module docs. Work is split by head: one task
+/// walks the key blocks once and runs every query's step on each block.
 pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, mask: Mask<'_>, out: &mut [f32]) {
-    dims.check(q, k, v, out, &mask);
     attention_split(q, (k, v), dims.lk, (&[], &[]), dims, scale, mask, out)
 }
 
@@ -464,11 +463,15 @@ pub fn attention_split(
     attention_impl(q, (k0, v0), n0, (k1, v1), dims, scale, mask, out, avx2_available(), false)
 }
 
-/// [`attention_split`] with the baseline build of the per-head loop only
-/// (for the test that the AVX2 build is bit-identical to it).
+/// [`attention_split`] in one of its other builds, for the tests that they
+/// change no bit: `avx2: false` forces the portable build of the per-head
+/// loop; `per_row: true` runs one task per (query row, head), each query
+/// reading its keys itself (the layout before queries were blocked per head).
 #[doc(hidden)]
 #[allow(clippy::too_many_arguments)]
-pub fn attention_split_baseline(
+pub fn attention_split_variant(
+    avx2: bool,
+    per_row: bool,
     q: &[f32],
     kv0: (&[f32], &[f32]),
     n0: usize,
@@ -478,25 +481,7 @@ pub fn attention_split_baseline(
     mask: Mask<'_>,
     out: &mut [f32],
 ) {
-    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, false, false)
-}
-
-/// [`attention_split`] computed one (query row, head) task at a time (each
-/// query reads its keys itself), the layout before queries were blocked per
-/// head; for the test that blocking changes no bit.
-#[doc(hidden)]
-#[allow(clippy::too_many_arguments)]
-pub fn attention_split_per_row(
-    q: &[f32],
-    kv0: (&[f32], &[f32]),
-    n0: usize,
-    kv1: (&[f32], &[f32]),
-    dims: AttnDims,
-    scale: f32,
-    mask: Mask<'_>,
-    out: &mut [f32],
-) {
-    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, avx2_available(), true)
+    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, avx2 && avx2_available(), per_row)
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -2,8 +2,7 @@
 
 use avblip_tensor::ThreadPool;
 use avblip_tensor::attention::{
-    AttnDims, Mask, attention, attention_beams, attention_ref, attention_split, attention_split_baseline,
-    attention_split_per_row,
+    AttnDims, Mask, attention, attention_beams, attention_ref, attention_split, attention_split_variant,
 };
 use avblip_tensor::matmul::{COL_BLOCK, linear, linear_ref};
 use avblip_tensor::ops::*;
@@ -144,7 +143,7 @@ fn split_keys_are_bitwise_the_concatenation() {
             );
             // The baseline (SSE2) build of the per-head loop gives the same bits as the AVX2 one.
             let mut base = vec![0.0; lq * w];
-            attention_split_baseline(&q, (k0, v0), n0, (k1, v1), dims, 0.3, mask, &mut base);
+            attention_split_variant(false, false, &q, (k0, v0), n0, (k1, v1), dims, 0.3, mask, &mut base);
             assert!(
                 base.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
                 "lq {lq} lk {lk}: baseline build differs at split {n0}"
@@ -208,7 +207,7 @@ fn query_blocking_changes_no_bit() {
         let dims = AttnDims { lq, lk, heads, head_dim: d };
         let mask = Mask { causal_past: causal.then(|| lk - lq), key_bias: bias.then_some(&kb[..]) };
         let mut want = vec![0.0; lq * w];
-        attention_split_per_row(&q, (&k, &v), lk, (&[], &[]), dims, 0.3, mask, &mut want);
+        attention_split_variant(true, true, &q, (&k, &v), lk, (&[], &[]), dims, 0.3, mask, &mut want);
         for pool in [&p1, &p2] {
             let mut got = vec![0.0; lq * w];
             pool.install(|| attention(&q, &k, &v, dims, 0.3, mask, &mut got));
