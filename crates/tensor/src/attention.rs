@@ -142,59 +142,131 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// `out[t] = qi · K[j0 + t, h]` for the keys of a block, with AVX2, eight keys
+/// at a time when the head width is a multiple of 8: eight independent
+/// accumulators (one per key) instead of one dependency chain, and their
+/// horizontal sums taken together. Each key's products and sums are exactly
+/// [`dot_avx2`]'s (and so [`dot`]'s): the same multiply-then-add per 8-lane
+/// chunk in the same order, and the same pairwise reduction
+/// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`, done for eight
+/// registers at once by 128-bit lane swaps and two horizontal adds (which
+/// add the same pairs; addition is commutative).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn scores_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, j0: usize, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let d = qi.len();
+    let mut t = 0;
+    if d % 8 == 0 {
+        while t + 8 <= out.len() {
+            let k: [&[f32]; 8] = std::array::from_fn(|u| keys.row(j0 + t + u, h).0);
+            let mut a = [_mm256_setzero_ps(); 8];
+            let mut c = 0;
+            while c < d {
+                // SAFETY: c + 8 <= d = qi.len() = every key row's length.
+                unsafe {
+                    let x = _mm256_loadu_ps(qi.as_ptr().add(c));
+                    for (au, ku) in a.iter_mut().zip(&k) {
+                        *au = _mm256_add_ps(*au, _mm256_mul_ps(x, _mm256_loadu_ps(ku.as_ptr().add(c))));
+                    }
+                }
+                c += 8;
+            }
+            // T[u] = [a_u.lo + a_u.hi | a_{u+4}.lo + a_{u+4}.hi]: the four pair sums of keys u and u + 4.
+            let tt: [__m256; 4] = std::array::from_fn(|u| {
+                _mm256_add_ps(
+                    _mm256_permute2f128_ps::<0x20>(a[u], a[u + 4]),
+                    _mm256_permute2f128_ps::<0x31>(a[u], a[u + 4]),
+                )
+            });
+            // hadd(hadd(T0, T1), hadd(T2, T3)) = [s0, s1, s2, s3 | s4, s5, s6, s7].
+            let s = _mm256_hadd_ps(_mm256_hadd_ps(tt[0], tt[1]), _mm256_hadd_ps(tt[2], tt[3]));
+            // SAFETY: t + 8 <= out.len().
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(t), s) };
+            t += 8;
+        }
+    }
+    for (u, o) in out.iter_mut().enumerate().skip(t) {
+        // SAFETY: the caller's contract (AVX2).
+        *o = unsafe { dot_avx2(qi, keys.row(j0 + u, h).0) };
+    }
+}
+
 /// `o[c] += p[t] · V[j0 + t, h][c]` for every key `t` of a block, with AVX2:
-/// the block's keys run innermost over 32 output columns held in registers
-/// (the portable loop stores `o` back after every key). Each `o[c]` still
-/// adds its products in key order, multiply then add, so the result is bit
-/// for bit the portable loop's.
+/// up to 96 output columns are held in registers while the block's keys run
+/// innermost (one independent chain per 8 columns; the portable loop stores
+/// `o` back after every key). Each `o[c]` still adds its products in key
+/// order, multiply then add, so the result is bit for bit the portable loop's.
 ///
 /// # Safety
 /// The CPU must support AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn accumulate_avx2(keys: &Keys<'_>, p: &[f32], j0: usize, h: usize, o: &mut [f32]) {
-    use std::arch::x86_64::*;
     let d = o.len();
-    let rows: Vec<&[f32]> = (0..p.len()).map(|t| keys.row(j0 + t, h).1).collect();
+    let mut rows = [std::ptr::null::<f32>(); KEY_BLOCK];
+    for (t, r) in rows.iter_mut().take(p.len()).enumerate() {
+        *r = keys.row(j0 + t, h).1.as_ptr();
+    }
+    let rows = &rows[..p.len()];
     let mut c = 0;
-    while c + 32 <= d {
-        // SAFETY: c + 32 <= d = o.len() = every row's length.
-        unsafe {
-            let op = o.as_mut_ptr().add(c);
-            let mut a = [
-                _mm256_loadu_ps(op),
-                _mm256_loadu_ps(op.add(8)),
-                _mm256_loadu_ps(op.add(16)),
-                _mm256_loadu_ps(op.add(24)),
-            ];
-            for (r, &pt) in rows.iter().zip(p) {
-                let pv = _mm256_set1_ps(pt);
-                let vp = r.as_ptr().add(c);
-                for (u, au) in a.iter_mut().enumerate() {
-                    *au = _mm256_add_ps(*au, _mm256_mul_ps(pv, _mm256_loadu_ps(vp.add(8 * u))));
-                }
-            }
-            for (u, au) in a.iter().enumerate() {
-                _mm256_storeu_ps(op.add(8 * u), *au);
-            }
-        }
-        c += 32;
+    while c + 96 <= d {
+        // SAFETY: c + 96 <= d = o.len() = every row's length; AVX2 per the contract.
+        unsafe { accumulate_cols::<12>(rows, p, o.as_mut_ptr().add(c), c) };
+        c += 96;
     }
-    while c + 8 <= d {
-        // SAFETY: c + 8 <= d.
-        unsafe {
-            let op = o.as_mut_ptr().add(c);
-            let mut a = _mm256_loadu_ps(op);
-            for (r, &pt) in rows.iter().zip(p) {
-                a = _mm256_add_ps(a, _mm256_mul_ps(_mm256_set1_ps(pt), _mm256_loadu_ps(r.as_ptr().add(c))));
-            }
-            _mm256_storeu_ps(op, a);
+    // SAFETY (every arm): c + 8·N <= d, as above.
+    unsafe {
+        let op = o.as_mut_ptr().add(c);
+        match (d - c) / 8 {
+            0 => {}
+            1 => accumulate_cols::<1>(rows, p, op, c),
+            2 => accumulate_cols::<2>(rows, p, op, c),
+            3 => accumulate_cols::<3>(rows, p, op, c),
+            4 => accumulate_cols::<4>(rows, p, op, c),
+            5 => accumulate_cols::<5>(rows, p, op, c),
+            6 => accumulate_cols::<6>(rows, p, op, c),
+            7 => accumulate_cols::<7>(rows, p, op, c),
+            8 => accumulate_cols::<8>(rows, p, op, c),
+            9 => accumulate_cols::<9>(rows, p, op, c),
+            10 => accumulate_cols::<10>(rows, p, op, c),
+            _ => accumulate_cols::<11>(rows, p, op, c),
         }
-        c += 8;
     }
+    c += (d - c) / 8 * 8;
     for (cc, oc) in o.iter_mut().enumerate().skip(c) {
         for (r, &pt) in rows.iter().zip(p) {
-            *oc += pt * r[cc];
+            // SAFETY: cc < d = every row's length.
+            *oc += pt * unsafe { *r.add(cc) };
+        }
+    }
+}
+
+/// `op[0..8N] += Σ_t p[t] · rows[t][c..c + 8N]`, keys in order, with `N`
+/// 8-lane accumulators held in registers.
+///
+/// # Safety
+/// AVX2; `op..op + 8N` writable and every `rows[t] + c .. + 8N` readable.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn accumulate_cols<const N: usize>(rows: &[*const f32], p: &[f32], op: *mut f32, c: usize) {
+    use std::arch::x86_64::*;
+    // SAFETY (all loads and stores): the ranges of the contract.
+    unsafe {
+        let mut a: [__m256; N] = std::array::from_fn(|u| _mm256_loadu_ps(op.add(8 * u)));
+        for (&r, &pt) in rows.iter().zip(p) {
+            let pv = _mm256_set1_ps(pt);
+            let vp = r.add(c);
+            for (u, au) in a.iter_mut().enumerate() {
+                *au = _mm256_add_ps(*au, _mm256_mul_ps(pv, _mm256_loadu_ps(vp.add(8 * u))));
+            }
+        }
+        for (u, au) in a.iter().enumerate() {
+            _mm256_storeu_ps(op.add(8 * u), *au);
         }
     }
 }
@@ -228,16 +300,18 @@ fn head_block<const AVX2: bool>(
 ) {
     let mut scores = [0.0f32; KEY_BLOCK];
     let sc = &mut scores[..nb];
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        // SAFETY: `head_block::<true>` is only instantiated by `head_avx2` and
+        // `queries_head_avx2`, whose contract is that the CPU supports AVX2.
+        unsafe { scores_avx2(keys, qi, h, j0, sc) };
+    }
     for (t, sj) in sc.iter_mut().enumerate() {
         let j = j0 + t;
-        let kj = keys.row(j, h).0;
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `head_block::<true>` is only called from `head_avx2` and
-        // `beams_head_avx2`, whose contract is that the CPU supports AVX2.
-        let qk = if AVX2 { unsafe { dot_avx2(qi, kj) } } else { dot(qi, kj) };
-        #[cfg(not(target_arch = "x86_64"))]
-        let qk = dot(qi, kj);
-        *sj = qk * keys.scale + keys.key_bias.map_or(0.0, |b| b[j]);
+        if !AVX2 {
+            *sj = dot(qi, keys.row(j, h).0);
+        }
+        *sj = *sj * keys.scale + keys.key_bias.map_or(0.0, |b| b[j]);
     }
     let bm = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     if bm == f32::NEG_INFINITY {

@@ -73,10 +73,9 @@ pub fn gelu_ref(x: f32) -> f32 {
 /// In-place ReLU.
 pub fn relu(x: &mut [f32]) {
     for v in x {
-        // `max` would turn NaN into 0; keep NaN visible like torch.relu.
-        if *v < 0.0 {
-            *v = 0.0;
-        }
+        // `max` would turn NaN into 0; keep NaN visible like torch.relu. A
+        // select, not a conditional store, so it vectorizes.
+        *v = if *v < 0.0 { 0.0 } else { *v };
     }
 }
 

@@ -123,10 +123,20 @@ fn split_keys_are_bitwise_the_concatenation() {
     // Beam search's shared prompt segment + a beam's own keys must give exactly
     // what one contiguous cache gives, wherever the split falls (inside a
     // 64-key block, on its edge, all shared, nothing shared).
+    // Head widths: 8-key score groups with 2 and 10 registers of columns
+    // (OPT-2.7B: 80), the 96-column register block plus a remainder, and a
+    // width that is no multiple of 8 (per-key dot products, scalar tail).
     let mut rng = Rng(9);
-    let (heads, d) = (4, 16);
-    let w = heads * d;
-    for (lq, lk) in [(1usize, 1usize), (1, 70), (3, 130), (5, 200)] {
+    for (lq, lk, heads, d) in [
+        (1usize, 1usize, 4usize, 16usize),
+        (1, 70, 4, 16),
+        (3, 130, 4, 16),
+        (5, 200, 4, 16),
+        (4, 75, 2, 80),
+        (3, 70, 1, 104),
+        (2, 67, 2, 20),
+    ] {
+        let w = heads * d;
         let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
         let dims = AttnDims { lq, lk, heads, head_dim: d };
         let mask = Mask { causal_past: Some(lk - lq), key_bias: None };
