@@ -67,17 +67,19 @@ impl AttnDims {
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Eight independent partial sums: vectorizes, and fixes the summation order.
+    // Fused multiply-adds, as the AVX2 build computes them (on a CPU without
+    // FMA `mul_add` is a correctly rounded software routine: slow, same bits).
     let mut acc = [0.0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let (ra, rb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
         for l in 0..8 {
-            acc[l] += x[l] * y[l];
+            acc[l] = x[l].mul_add(y[l], acc[l]);
         }
     }
     let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
     for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
+        s = x.mul_add(*y, s);
     }
     s
 }
@@ -111,14 +113,14 @@ impl Keys<'_> {
 }
 
 /// [`dot`] with AVX2 intrinsics, bit for bit: the same eight partial sums
-/// (one 8-lane register, multiply then add), the same pairwise reduction
+/// (one 8-lane register, fused multiply-add), the same pairwise reduction
 /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`, the same scalar tail.
 /// (LLVM vectorizes the portable [`dot`] poorly: 4-lane halves and shuffles.)
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     use std::arch::x86_64::*;
@@ -128,7 +130,7 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     while i + 8 <= n {
         // SAFETY: i + 8 <= n, inside both slices.
         let (x, y) = unsafe { (_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i))) };
-        acc = _mm256_add_ps(acc, _mm256_mul_ps(x, y));
+        acc = _mm256_fmadd_ps(x, y, acc);
         i += 8;
     }
     // t = [a0+a4, a1+a5, a2+a6, a3+a7]; u = [t0+t1, ., t2+t3, .]; s = u0 + u2.
@@ -136,7 +138,7 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     let u = _mm_add_ps(t, _mm_shuffle_ps::<0b10_11_00_01>(t, t));
     let mut s = _mm_cvtss_f32(u) + _mm_cvtss_f32(_mm_movehl_ps(u, u));
     while i < n {
-        s += a[i] * b[i];
+        s = a[i].mul_add(b[i], s);
         i += 1;
     }
     s
@@ -146,21 +148,21 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
 /// at a time when the head width is a multiple of 8: eight independent
 /// accumulators (one per key) instead of one dependency chain, and their
 /// horizontal sums taken together. Each key's products and sums are exactly
-/// [`dot_avx2`]'s (and so [`dot`]'s): the same multiply-then-add per 8-lane
+/// [`dot_avx2`]'s (and so [`dot`]'s): the same fused multiply-add per 8-lane
 /// chunk in the same order, and the same pairwise reduction
 /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`, done for eight
 /// registers at once by 128-bit lane swaps and two horizontal adds (which
 /// add the same pairs; addition is commutative).
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn scores_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, j0: usize, out: &mut [f32]) {
     use std::arch::x86_64::*;
     let d = qi.len();
     let mut t = 0;
-    if d % 8 == 0 {
+    if d.is_multiple_of(8) {
         while t + 8 <= out.len() {
             let k: [&[f32]; 8] = std::array::from_fn(|u| keys.row(j0 + t + u, h).0);
             let mut a = [_mm256_setzero_ps(); 8];
@@ -170,7 +172,7 @@ unsafe fn scores_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, j0: usize, out: &mu
                 unsafe {
                     let x = _mm256_loadu_ps(qi.as_ptr().add(c));
                     for (au, ku) in a.iter_mut().zip(&k) {
-                        *au = _mm256_add_ps(*au, _mm256_mul_ps(x, _mm256_loadu_ps(ku.as_ptr().add(c))));
+                        *au = _mm256_fmadd_ps(x, _mm256_loadu_ps(ku.as_ptr().add(c)), *au);
                     }
                 }
                 c += 8;
@@ -190,7 +192,7 @@ unsafe fn scores_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, j0: usize, out: &mu
         }
     }
     for (u, o) in out.iter_mut().enumerate().skip(t) {
-        // SAFETY: the caller's contract (AVX2).
+        // SAFETY: the caller's contract (AVX2 + FMA).
         *o = unsafe { dot_avx2(qi, keys.row(j0 + u, h).0) };
     }
 }
@@ -199,12 +201,12 @@ unsafe fn scores_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, j0: usize, out: &mu
 /// up to 96 output columns are held in registers while the block's keys run
 /// innermost (one independent chain per 8 columns; the portable loop stores
 /// `o` back after every key). Each `o[c]` still adds its products in key
-/// order, multiply then add, so the result is bit for bit the portable loop's.
+/// order, one fused multiply-add each, so the result is bit for bit the portable loop's.
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn accumulate_avx2(keys: &Keys<'_>, p: &[f32], j0: usize, h: usize, o: &mut [f32]) {
     let d = o.len();
     let mut rows = [std::ptr::null::<f32>(); KEY_BLOCK];
@@ -214,7 +216,7 @@ unsafe fn accumulate_avx2(keys: &Keys<'_>, p: &[f32], j0: usize, h: usize, o: &m
     let rows = &rows[..p.len()];
     let mut c = 0;
     while c + 96 <= d {
-        // SAFETY: c + 96 <= d = o.len() = every row's length; AVX2 per the contract.
+        // SAFETY: c + 96 <= d = o.len() = every row's length; AVX2 + FMA per the contract.
         unsafe { accumulate_cols::<12>(rows, p, o.as_mut_ptr().add(c), c) };
         c += 96;
     }
@@ -240,7 +242,7 @@ unsafe fn accumulate_avx2(keys: &Keys<'_>, p: &[f32], j0: usize, h: usize, o: &m
     for (cc, oc) in o.iter_mut().enumerate().skip(c) {
         for (r, &pt) in rows.iter().zip(p) {
             // SAFETY: cc < d = every row's length.
-            *oc += pt * unsafe { *r.add(cc) };
+            *oc = pt.mul_add(unsafe { *r.add(cc) }, *oc);
         }
     }
 }
@@ -249,9 +251,9 @@ unsafe fn accumulate_avx2(keys: &Keys<'_>, p: &[f32], j0: usize, h: usize, o: &m
 /// 8-lane accumulators held in registers.
 ///
 /// # Safety
-/// AVX2; `op..op + 8N` writable and every `rows[t] + c .. + 8N` readable.
+/// AVX2 + FMA; `op..op + 8N` writable and every `rows[t] + c .. + 8N` readable.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn accumulate_cols<const N: usize>(rows: &[*const f32], p: &[f32], op: *mut f32, c: usize) {
     use std::arch::x86_64::*;
@@ -262,7 +264,7 @@ unsafe fn accumulate_cols<const N: usize>(rows: &[*const f32], p: &[f32], op: *m
             let pv = _mm256_set1_ps(pt);
             let vp = r.add(c);
             for (u, au) in a.iter_mut().enumerate() {
-                *au = _mm256_add_ps(*au, _mm256_mul_ps(pv, _mm256_loadu_ps(vp.add(8 * u))));
+                *au = _mm256_fmadd_ps(pv, _mm256_loadu_ps(vp.add(8 * u)), *au);
             }
         }
         for (u, au) in a.iter().enumerate() {
@@ -339,7 +341,7 @@ fn head_block<const AVX2: bool>(
     for (t, &p) in sc.iter().enumerate() {
         *l += p;
         for (a, &x) in o.iter_mut().zip(keys.row(j0 + t, h).1) {
-            *a += p * x;
+            *a = p.mul_add(x, *a);
         }
     }
 }
@@ -392,9 +394,9 @@ fn queries_head<const AVX2: bool>(
 /// [`queries_head`] compiled with AVX2 enabled.
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn queries_head_avx2(
     keys: &[Keys<'_>],
     per_query: bool,
@@ -485,15 +487,16 @@ pub fn attention_beams(
     all_heads(&keys, true, q, b, heads, &|_| lk, out, avx2_available());
 }
 
-/// [`head`] compiled with AVX2 enabled: 8-lane vectors for [`dot`]'s eight
-/// partial sums and the value accumulation. The operations are the same
-/// (Rust never contracts a multiply and an add into an FMA), so results are
-/// bit-identical to the baseline build (tested), only faster.
+/// [`head`] compiled with AVX2 and FMA enabled: 8-lane vectors for [`dot`]'s
+/// eight partial sums and the value accumulation. The operations are the
+/// same (every product-sum is one fused multiply-add, `f32::mul_add` in the
+/// portable build), so results are bit-identical to the baseline build
+/// (tested), only faster.
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn head_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, n: usize, o: &mut [f32]) {
     head::<true>(keys, qi, h, n, o)
 }
@@ -502,7 +505,7 @@ unsafe fn head_avx2(keys: &Keys<'_>, qi: &[f32], h: usize, n: usize, o: &mut [f3
 fn avx2_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        is_x86_feature_detected!("avx2")
+        is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
