@@ -5,6 +5,7 @@
   golden avblip     [--out DIR] [--only NAME]                    tiny AVBLIP models + videos + goldens (tests/fixtures/avblip)
   golden blip2      [--out DIR]                                  tiny BLIP-2 checkpoints + goldens (tests/fixtures/blip2)
   golden demo       [--out DIR]                                  reference tokens of the shipped demo (tests/fixtures/demo)
+  golden specs      [--out DIR]                                  context-spec grammar + clip selection (tests/fixtures/specs)
   golden all        [--out-root DIR]                             every golden, into DIR/<name>
   scan-seeds opt    --model NAME --from A --to B                 margin check of candidate seeds, writes nothing
   kitchen           --out DIR [--seed 0] [--videos N] [--preset small|full] | --check | --out DIR --probe
@@ -35,6 +36,7 @@ GOLDENS: dict[str, tuple[str, str]] = {
     "avblip": ("avblip", "avblip_tools.golden_avblip:write_avblip_goldens"),
     "blip2": ("blip2", "avblip_tools.golden_blip2:write_blip2_goldens"),
     "demo": ("demo", "avblip_tools.golden_demo:write_demo_goldens"),
+    "specs": ("specs", "avblip_tools.golden_specs:write_spec_goldens"),
 }
 
 
@@ -81,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--only", action="append", help="model name; repeatable (avblip only)")
     p = golden_sub.add_parser("demo", help="reference tokens of the shipped demo models on the demo video")
     p.add_argument("--out", type=Path, default=FIXTURES_DIR / GOLDENS["demo"][0])
+    p = golden_sub.add_parser("specs", help="context-spec goldens: accepted specs and the clips they select")
+    p.add_argument("--out", type=Path, default=FIXTURES_DIR / GOLDENS["specs"][0])
     p = golden_sub.add_parser("all", help="every golden, into OUT_ROOT/<name>")
     p.add_argument("--out-root", type=Path, default=FIXTURES_DIR)
 
@@ -123,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"golden tokenizer: module {e.name} does not exist yet", file=sys.stderr)
                     return 2
                 raise
-        elif args.what == "demo":
-            _run_golden("demo", args.out)
+        elif args.what in ("demo", "specs"):
+            _run_golden(args.what, args.out)
         elif args.what in ("avblip", "blip2"):
             kw = {"only": args.only} if args.what == "avblip" and args.only else {}
             _run_golden(args.what, args.out, **kw)

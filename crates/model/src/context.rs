@@ -26,59 +26,70 @@ pub struct SpecError {
 }
 
 impl ContextSpec {
-    /// Parses a spec.
+    /// Parses a spec, with the reference's grammar (`avblip_ref.parse_context_spec`,
+    /// checked against it by `tests/context_specs.rs`): comma-separated items, no
+    /// whitespace; an item is `0`, `-N` or `+N` (N ≥ 1, no leading zero, sign
+    /// required) or `*`; a `*` counts as −∞ before the `0` and +∞ after it, and
+    /// the items must strictly increase, so a `*` is the first or the last item
+    /// and there is at most one per side. Explicit offsets on a `*` side are
+    /// redundant but allowed (`*,-1,0` selects what `*,0` does).
     pub fn parse(spec: &str) -> Result<Self, SpecError> {
         let err = |why: String| SpecError { spec: spec.to_string(), why };
-        let (mut offsets, mut all_before, mut all_after) = (Vec::new(), false, false);
-        let mut seen_zero = false;
-        for (i, raw) in spec.split(',').enumerate() {
-            let item = raw.trim();
+        if spec.is_empty() {
+            return Err(err("the spec is empty".into()));
+        }
+        // `None` is a `*`.
+        let mut items: Vec<Option<i64>> = Vec::new();
+        for (i, item) in spec.split(',').enumerate() {
             if item.is_empty() {
                 return Err(err(format!("item {} is empty", i + 1)));
             }
             if item == "*" {
-                if seen_zero {
-                    if all_after {
-                        return Err(err("more than one * after 0".into()));
-                    }
-                    all_after = true;
-                } else {
-                    if all_before || !offsets.is_empty() {
-                        return Err(err("* before 0 must come first and only once".into()));
-                    }
-                    all_before = true;
-                }
+                items.push(None);
                 continue;
             }
-            if all_after {
-                return Err(err(format!("`{item}` after a trailing *")));
+            if item.chars().any(char::is_whitespace) {
+                return Err(err(format!("`{item}`: no spaces inside a spec")));
             }
-            let sign_ok = item == "0" || item.starts_with('+') || item.starts_with('-');
-            let value: i64 = item.parse().map_err(|_| err(format!("`{item}` is not an offset (0, -N, +N or *)")))?;
-            if !sign_ok {
-                return Err(err(format!("`{item}`: write non-zero offsets with a sign (+{item})")));
+            let digits = item.strip_prefix(['+', '-']);
+            let well_formed = item == "0"
+                || digits
+                    .is_some_and(|d| !d.is_empty() && !d.starts_with('0') && d.bytes().all(|b| b.is_ascii_digit()));
+            if !well_formed {
+                if item.bytes().all(|b| b.is_ascii_digit()) && !item.starts_with('0') {
+                    return Err(err(format!("`{item}`: write non-zero offsets with a sign (+{item})")));
+                }
+                return Err(err(format!(
+                    "`{item}` is not an offset (0, -N or +N with N >= 1 and no leading zero, or *)"
+                )));
             }
-            if value == 0 {
-                seen_zero = true;
-            }
-            if let Some(&last) = offsets.last()
-                && value <= last
-            {
-                return Err(err(format!("offsets must increase, but {value} follows {last}")));
-            }
-            if all_before && value < 0 {
-                return Err(err(format!("`{item}` after a leading * (which already takes every earlier clip)")));
-            }
-            offsets.push(value);
+            let value: i64 = item.parse().map_err(|_| err(format!("`{item}` is too large")))?;
+            items.push(Some(value));
         }
-        if !seen_zero {
+        let Some(zero) = items.iter().position(|&v| v == Some(0)) else {
             return Err(err("the current clip 0 must be part of the spec".into()));
+        };
+        // A `*` sorts as -inf before the 0 and +inf after it; items must strictly increase.
+        let rank = |i: usize| match items[i] {
+            Some(v) => v as f64,
+            None if i < zero => f64::NEG_INFINITY,
+            None => f64::INFINITY,
+        };
+        for i in 1..items.len() {
+            if rank(i - 1) >= rank(i) {
+                return Err(err(match (items[i - 1], items[i]) {
+                    (Some(a), Some(b)) => format!("offsets must increase, but {b} follows {a}"),
+                    _ => "a * must be the first item (every earlier clip) or the last (every later clip), \
+                          at most once per side"
+                        .into(),
+                }));
+            }
         }
         Ok(ContextSpec {
-            offsets,
-            all_before,
-            all_after,
-            text: spec.split(',').map(str::trim).collect::<Vec<_>>().join(","),
+            offsets: items.iter().flatten().copied().collect(),
+            all_before: items[0].is_none() && zero > 0,
+            all_after: items[items.len() - 1].is_none() && zero < items.len() - 1,
+            text: spec.to_string(),
         })
     }
 
@@ -90,16 +101,18 @@ impl ContextSpec {
     /// The clips (and their offsets) for clip `c` of an `n`-clip video, in
     /// order; clips beyond the video's edges are dropped.
     pub fn clips(&self, c: usize, n: usize) -> Vec<(usize, i64)> {
-        let c = c as i64;
-        let mut out = Vec::new();
+        let (c, n) = (c as i64, n as i64);
+        let mut offsets: Vec<i64> = self.offsets.iter().copied().filter(|&o| (0..n).contains(&(c + o))).collect();
         if self.all_before {
-            out.extend((0..c).map(|j| (j as usize, j - c)));
+            offsets.extend(-c..0);
         }
-        out.extend(self.offsets.iter().filter(|&&o| (0..n as i64).contains(&(c + o))).map(|&o| ((c + o) as usize, o)));
         if self.all_after {
-            out.extend((c + 1..n as i64).map(|j| (j as usize, j - c)));
+            offsets.extend(1..n - c);
         }
-        out
+        // Explicit offsets on a `*` side select clips the `*` already has.
+        offsets.sort_unstable();
+        offsets.dedup();
+        offsets.into_iter().map(|o| ((c + o) as usize, o)).collect()
     }
 
     /// A filename-safe key (`-2,-1,0,+1,+2` → `m2_m1_0_p1_p2`, `*,0,*` → `s_0_s`).
@@ -132,9 +145,11 @@ mod tests {
         assert!(ContextSpec::parse("0").unwrap().is_baseline());
         assert_eq!(ContextSpec::parse("-1,0,+1").unwrap().key(), "m1_0_p1");
         assert_eq!(ContextSpec::parse("*,0,*").unwrap().key(), "s_0_s");
-        for s in ["-1,0", "-2,-1,0", "*,0", "-1,0,+1", "-2,-1,0,+1,+2", "*,0,*", " -1 , 0 "] {
+        for s in ["-1,0", "-2,-1,0", "*,0", "-1,0,+1", "-2,-1,0,+1,+2", "*,0,*"] {
             ContextSpec::parse(s).unwrap();
         }
+        // Redundant offsets on a `*` side: the same clips as without them.
+        assert_eq!(ContextSpec::parse("*,-1,0").unwrap().clips(2, 5), ContextSpec::parse("*,0").unwrap().clips(2, 5));
     }
 
     #[test]
@@ -148,9 +163,11 @@ mod tests {
             ("+1,0", "increase"),
             ("0,1", "with a sign"),
             ("0,x", "not an offset"),
-            ("*,*,0", "only once"),
-            ("0,*,+1", "trailing *"),
-            ("*,-1,0", "leading *"),
+            ("*,*,0", "at most once per side"),
+            ("0,*,+1", "the last"),
+            ("-1, 0", "no spaces"),
+            ("+01,0", "leading zero"),
+            ("-0,0", "not an offset"),
         ] {
             let e = ContextSpec::parse(s).unwrap_err();
             assert!(e.to_string().contains(why), "{s:?}: {e}");
