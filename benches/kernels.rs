@@ -52,7 +52,10 @@ fn bench_attention(c: &mut Criterion) {
     g.sample_size(10).measurement_time(Duration::from_secs(3));
     // Q-former cross-attention: 32 queries over 100 frames, 12 heads × 64.
     // OPT-2.7B decode: 1 query (and 5 beams' worth) over 300 cached keys, 32 heads × 80.
-    for &(lq, lk, heads, d, causal) in &[(32, 100, 12, 64, false), (1, 300, 32, 80, true), (64, 64, 32, 80, true)] {
+    // OPT-2.7B prefill: 64 and 300 prompt tokens (one layer), causal.
+    for &(lq, lk, heads, d, causal) in
+        &[(32, 100, 12, 64, false), (1, 300, 32, 80, true), (64, 64, 32, 80, true), (300, 300, 32, 80, true)]
+    {
         let w = heads * d;
         let (q, k, v) = (random(lq * w, 4), random(lk * w, 5), random(lk * w, 6));
         let mut out = vec![0.0; lq * w];

@@ -18,6 +18,12 @@ use crate::ops::exp_f32;
 /// Keys scored per block of the online softmax.
 const KEY_BLOCK: usize = 64;
 
+/// Query rows from which attention runs per head as two GEMMs (scores
+/// `Q_h·K_hᵀ`, softmax, `P·V_h`) rather than the fused online-softmax loop:
+/// long prefills, where the fused loop's per-(query, key block) work is
+/// latency-bound and faer's packed products are several times faster.
+pub const GEMM_MIN_LQ: usize = 64;
+
 /// Which keys each query may see, and additive key biases.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Mask<'a> {
@@ -537,13 +543,14 @@ pub fn attention_split(
     mask: Mask<'_>,
     out: &mut [f32],
 ) {
-    attention_impl(q, (k0, v0), n0, (k1, v1), dims, scale, mask, out, avx2_available(), false)
+    attention_impl(q, (k0, v0), n0, (k1, v1), dims, scale, mask, out, avx2_available(), false, false)
 }
 
-/// [`attention_split`] in one of its other builds, for the tests that they
-/// change no bit: `avx2: false` forces the portable build of the per-head
-/// loop; `per_row: true` runs one task per (query row, head), each query
-/// reading its keys itself (the layout before queries were blocked per head).
+/// [`attention_split`] on the fused online-softmax loop whatever `lq` (no
+/// GEMM path), in one of its builds, for the tests that they change no bit:
+/// `avx2: false` forces the portable build of the per-head loop; `per_row:
+/// true` runs one task per (query row, head), each query reading its keys
+/// itself (the layout before queries were blocked per head).
 #[doc(hidden)]
 #[allow(clippy::too_many_arguments)]
 pub fn attention_split_variant(
@@ -558,7 +565,7 @@ pub fn attention_split_variant(
     mask: Mask<'_>,
     out: &mut [f32],
 ) {
-    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, avx2 && avx2_available(), per_row)
+    attention_impl(q, kv0, n0, kv1, dims, scale, mask, out, avx2 && avx2_available(), per_row, true)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -573,6 +580,7 @@ fn attention_impl(
     out: &mut [f32],
     avx2: bool,
     per_row: bool,
+    fused_only: bool,
 ) {
     let AttnDims { lq, heads, head_dim: d, .. } = dims;
     let w = heads * d;
@@ -588,6 +596,10 @@ fn attention_impl(
         return;
     }
     let keys = Keys { k0, v0, n0, k1, v1, w, d, scale, key_bias: mask.key_bias };
+    if !per_row && !fused_only && lq >= GEMM_MIN_LQ {
+        gemm_heads(&keys, q, lq, heads, &|i| dims.visible(&mask, i), &mut out[..lq * w]);
+        return;
+    }
     if !per_row {
         all_heads(&[keys], false, q, lq, heads, &|i| dims.visible(&mask, i), &mut out[..lq * w], avx2);
         return;
@@ -610,6 +622,121 @@ fn attention_impl(
     } else {
         out.par_chunks_mut(d).enumerate().for_each(one);
     }
+}
+
+/// Attention per head as two GEMMs, for `lq >= GEMM_MIN_LQ`: `S = Q_h·K_hᵀ`
+/// over the keys any query sees (each segment into its columns of `S`),
+/// `P = exp(scale·S + bias − rowmax)` over each row's visible keys (0
+/// elsewhere), `O_h = P·V_h / rowsum`, with the fused loop's per-score
+/// formula, f32 row sums and `1/l` scaling. Heads run in parallel, each
+/// sequentially, so results do not depend on the thread count; they differ
+/// from the fused loop's in the last bits (other summation orders).
+fn gemm_heads(
+    keys: &Keys<'_>,
+    q: &[f32],
+    lq: usize,
+    heads: usize,
+    n: &(dyn Fn(usize) -> usize + Sync),
+    out: &mut [f32],
+) {
+    use crate::matmul::{Strided, matmul_ab, matmul_abt};
+    let avx2 = avx2_available();
+    let (d, w, n0) = (keys.d, keys.w, keys.n0);
+    let nk = (0..lq).map(n).max().unwrap_or(0);
+    let one = |h: usize| -> Vec<f32> {
+        let mut o = vec![0.0f32; lq * d];
+        if nk == 0 {
+            return o;
+        }
+        let (a, b) = (n0.min(nk), nk - n0.min(nk));
+        let mut s = vec![0.0f32; lq * nk];
+        let qh = Strided::new(&q[h * d..], lq, d, w);
+        if a > 0 {
+            matmul_abt(qh, Strided::new(&keys.k0[h * d..], a, d, w), &mut s, nk);
+        }
+        if b > 0 {
+            matmul_abt(qh, Strided::new(&keys.k1[h * d..], b, d, w), &mut s[a..], nk);
+        }
+        let mut l = vec![0.0f32; lq];
+        for (i, (row, li)) in s.chunks_exact_mut(nk).zip(&mut l).enumerate() {
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: `avx2` is only true when `avx2_available()`.
+                *li = unsafe { softmax_row_avx2(row, n(i), keys.scale, keys.key_bias) };
+                continue;
+            }
+            *li = softmax_row(row, n(i), keys.scale, keys.key_bias);
+        }
+        if a > 0 {
+            matmul_ab(Strided::new(&s, lq, a, nk), Strided::new(&keys.v0[h * d..], a, d, w), &mut o, d, false);
+        }
+        if b > 0 {
+            let vb = Strided::new(&keys.v1[h * d..], b, d, w);
+            matmul_ab(Strided::new(&s[a..], lq, b, nk), vb, &mut o, d, a > 0);
+        }
+        for (oi, &li) in o.chunks_exact_mut(d).zip(&l) {
+            head_finish(li, oi);
+        }
+        o
+    };
+    let per_head: Vec<Vec<f32>> = if rayon::current_num_threads() == 1 || heads == 1 {
+        (0..heads).map(one).collect()
+    } else {
+        (0..heads).into_par_iter().map(one).collect()
+    };
+    for (h, o) in per_head.iter().enumerate() {
+        for (i, oi) in o.chunks_exact(d).enumerate() {
+            out[i * w + h * d..i * w + (h + 1) * d].copy_from_slice(oi);
+        }
+    }
+}
+
+/// One score row of [`gemm_heads`] in place: `p_j = exp(scale·s_j + bias_j −
+/// max)` for the `ni` visible keys, 0 for the rest; returns `Σ p_j` (eight
+/// partial sums, then pairwise). A row whose visible scores are all −∞ (or
+/// that sees no key) becomes zeros with sum 0, as in the fused loop.
+#[inline(always)]
+fn softmax_row(row: &mut [f32], ni: usize, scale: f32, bias: Option<&[f32]>) -> f32 {
+    let (vis, rest) = row.split_at_mut(ni);
+    match bias {
+        Some(b) => vis.iter_mut().zip(b).for_each(|(sj, &bj)| *sj = *sj * scale + bj),
+        None => vis.iter_mut().for_each(|sj| *sj = *sj * scale + 0.0),
+    }
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let chunks = vis.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (m, &x) in lanes.iter_mut().zip(c) {
+            *m = if x > *m { x } else { *m };
+        }
+    }
+    let m = tail.iter().chain(&lanes).copied().fold(f32::NEG_INFINITY, f32::max);
+    if m == f32::NEG_INFINITY {
+        row.fill(0.0);
+        return 0.0;
+    }
+    vis.iter_mut().for_each(|sj| *sj = exp_f32(*sj - m));
+    rest.fill(0.0);
+    let mut acc = [0.0f32; 8];
+    let chunks = vis.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// [`softmax_row`] compiled with AVX2 and FMA enabled (same operations, so
+/// the same bits: Rust does not contract `a * b + c`).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softmax_row_avx2(row: &mut [f32], ni: usize, scale: f32, bias: Option<&[f32]>) -> f32 {
+    softmax_row(row, ni, scale, bias)
 }
 
 /// Reference twin of [`attention`]: build the score row, soft-max it in f64,

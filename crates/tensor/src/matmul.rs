@@ -101,3 +101,69 @@ pub fn matmul_nn(a: &[f32], m: usize, k: usize, b: &[f32], n: usize, c: &mut [f3
     let b = MatRef::from_row_major_slice(&b[..k * n], k, n);
     matmul(dst, Accum::Replace, a, b, 1.0f32, Par::Seq);
 }
+
+/// A row-major `[rows, cols]` view with row stride `ld` into `s` (e.g. one
+/// head's columns of a `[rows, heads·d]` buffer), checked to lie inside `s`.
+#[derive(Clone, Copy, Debug)]
+pub struct Strided<'a> {
+    s: &'a [f32],
+    rows: usize,
+    cols: usize,
+    ld: usize,
+}
+
+impl<'a> Strided<'a> {
+    /// # Panics
+    /// If `cols > ld` (rows > 1) or the last row ends past `s`.
+    pub fn new(s: &'a [f32], rows: usize, cols: usize, ld: usize) -> Self {
+        assert!(rows <= 1 || cols <= ld, "strided view: {cols} columns with row stride {ld}");
+        assert!(
+            rows == 0 || (rows - 1) * ld + cols <= s.len(),
+            "strided view [{rows}, {cols}] (stride {ld}) past {}",
+            s.len()
+        );
+        Strided { s, rows, cols, ld }
+    }
+
+    fn mat(&self) -> MatRef<'a, f32> {
+        if self.rows == 0 || self.cols == 0 {
+            return MatRef::from_row_major_slice(&[], self.rows, self.cols);
+        }
+        // SAFETY: `new` checked that every element (i, j), i < rows, j < cols,
+        // at offset i·ld + j lies inside `s`, which is borrowed for 'a.
+        unsafe { MatRef::from_raw_parts(self.s.as_ptr(), self.rows, self.cols, self.ld as isize, 1) }
+    }
+}
+
+/// `c = a · bᵀ` (`a` `[m, k]`, `b` `[n, k]`; `c` `[m, n]` row-major with
+/// row stride `ldc`), sequential: attention scores `Q_h · K_hᵀ` of one head.
+///
+/// # Panics
+/// If the inner widths differ or `c` does not hold `[m, n]` at stride `ldc`.
+pub fn matmul_abt(a: Strided<'_>, b: Strided<'_>, c: &mut [f32], ldc: usize) {
+    assert_eq!(a.cols, b.cols, "matmul_abt: inner widths differ");
+    product(a.mat(), b.mat().transpose(), c, ldc, false);
+}
+
+/// `c (+)= a · b` (`a` `[m, k]`, `b` `[k, n]`; `c` `[m, n]` row-major with
+/// row stride `ldc`, added to when `accumulate`), sequential: `P · V_h`.
+///
+/// # Panics
+/// If the inner widths differ or `c` does not hold `[m, n]` at stride `ldc`.
+pub fn matmul_ab(a: Strided<'_>, b: Strided<'_>, c: &mut [f32], ldc: usize, accumulate: bool) {
+    assert_eq!(a.cols, b.rows, "matmul_ab: inner widths differ");
+    product(a.mat(), b.mat(), c, ldc, accumulate);
+}
+
+fn product(a: MatRef<'_, f32>, b: MatRef<'_, f32>, c: &mut [f32], ldc: usize, accumulate: bool) {
+    let (m, n) = (a.nrows(), b.ncols());
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(n <= ldc && (m - 1) * ldc + n <= c.len(), "product: c does not hold [{m}, {n}] at stride {ldc}");
+    // SAFETY: every element (i, j), i < m, j < n, at offset i·ldc + j lies
+    // inside `c` (asserted), which is borrowed mutably for the call.
+    let dst = unsafe { MatMut::from_raw_parts_mut(c.as_mut_ptr(), m, n, ldc as isize, 1) };
+    let accum = if accumulate { Accum::Add } else { Accum::Replace };
+    matmul(dst, accum, a, b, 1.0f32, Par::Seq);
+}

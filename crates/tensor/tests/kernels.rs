@@ -2,7 +2,7 @@
 
 use avblip_tensor::ThreadPool;
 use avblip_tensor::attention::{
-    AttnDims, Mask, attention, attention_beams, attention_ref, attention_split, attention_split_variant,
+    AttnDims, GEMM_MIN_LQ, Mask, attention, attention_beams, attention_ref, attention_split, attention_split_variant,
 };
 use avblip_tensor::matmul::{COL_BLOCK, linear, linear_ref};
 use avblip_tensor::ops::*;
@@ -220,8 +220,52 @@ fn query_blocking_changes_no_bit() {
         attention_split_variant(true, true, &q, (&k, &v), lk, (&[], &[]), dims, 0.3, mask, &mut want);
         for pool in [&p1, &p2] {
             let mut got = vec![0.0; lq * w];
-            pool.install(|| attention(&q, &k, &v, dims, 0.3, mask, &mut got));
+            pool.install(|| {
+                attention_split_variant(true, false, &q, (&k, &v), lk, (&[], &[]), dims, 0.3, mask, &mut got)
+            });
             assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "lq {lq} lk {lk} heads {heads}");
+        }
+    }
+}
+
+#[test]
+fn gemm_attention_matches_reference_and_is_thread_invariant() {
+    // From GEMM_MIN_LQ query rows attention runs as two GEMMs per head:
+    // causal prefill (from an empty cache and after one), key-bias masks
+    // with -inf-like biases, cross-attention, keys in two segments; against
+    // the f64 reference, the fused loop, and bitwise at 1 and 2 threads.
+    let (p1, p2) = (ThreadPool::new(1).unwrap(), ThreadPool::new(2).unwrap());
+    let mut rng = Rng(31);
+    for (lq, lk, heads, d, causal, bias, n0) in [
+        (GEMM_MIN_LQ, GEMM_MIN_LQ, 4usize, 20usize, true, false, 0usize),
+        (300, 300, 2, 80, true, false, 0),
+        (70, 90, 3, 16, true, false, 50),
+        (64, 64, 2, 16, false, true, 64),
+        (100, 37, 2, 64, false, false, 10),
+    ] {
+        let w = heads * d;
+        let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
+        let kb: Vec<f32> = (0..lk).map(|j| if j % 5 == 3 { f32::MIN } else { 0.01 * j as f32 }).collect();
+        let dims = AttnDims { lq, lk, heads, head_dim: d };
+        let mask = Mask { causal_past: causal.then(|| lk - lq), key_bias: bias.then_some(&kb[..]) };
+        let (k0, k1) = k.split_at(n0 * w);
+        let (v0, v1) = v.split_at(n0 * w);
+        let (mut want, mut fused) = (vec![0.0; lq * w], vec![0.0; lq * w]);
+        attention_ref(&q, &k, &v, dims, 0.3, mask, &mut want);
+        attention_split_variant(true, false, &q, (&k, &v), lk, (&[], &[]), dims, 0.3, mask, &mut fused);
+        let mut first: Option<Vec<f32>> = None;
+        for pool in [&p1, &p2] {
+            let mut got = vec![f32::NAN; lq * w];
+            pool.install(|| attention_split(&q, (k0, v0), n0, (k1, v1), dims, 0.3, mask, &mut got));
+            let what = format!("gemm attention lq {lq} lk {lk} d {d} split {n0}");
+            assert_close(&got, &want, 1e-5, 1e-4, &what);
+            assert_close(&got, &fused, 1e-5, 1e-4, &format!("{what} vs fused"));
+            match &first {
+                None => first = Some(got),
+                Some(f) => {
+                    assert!(f.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: 1 vs 2 threads")
+                }
+            }
         }
     }
 }
