@@ -2,10 +2,12 @@
 //!
 //! For every query row `i` and head `h`:
 //! `out[i, h] = Σ_j softmax_j(scale · q[i,h]·k[j,h] + key_bias[j]) · v[j,h]`,
-//! over the keys `j` the mask allows. The softmax is computed in one pass over
+//! over the keys `j` the mask allows. Below [`GEMM_MIN_LQ`] query rows (decode,
+//! beams, the Q-former's 32 queries) the softmax is computed in one pass over
 //! the keys (running max and sum, rescaling the accumulator when the max
-//! grows, once per block of 64 keys), so no `[Lq, Lk]` score matrix is ever
-//! built and K/V are read straight from the cache.
+//! grows, once per block of 64 keys), so no `[Lq, Lk]` score matrix is built
+//! and K/V are read straight from the cache. From [`GEMM_MIN_LQ`] rows (long
+//! prefills) each head is two faer GEMMs around a row softmax.
 //!
 //! Layout: `q` is `[lq, heads·head_dim]`, `k` and `v` are `[lk, heads·head_dim]`
 //! (rows of the KV cache), `out` is `[lq, heads·head_dim]`, all row-major, head
