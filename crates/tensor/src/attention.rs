@@ -444,10 +444,19 @@ fn all_heads(
         queries_head::<false>(keys, per_query, q, w, h, n, &mut o);
         o
     };
+    run_heads(heads, d, one, out);
+}
+
+/// Runs `one(h)` (head `h`'s `[n_q, d]` result) for every head, in parallel
+/// unless the pool has one thread, and scatters each into its columns of
+/// `out` (`[n_q, heads·d]`). Which thread runs a head never changes what it
+/// computes.
+fn run_heads(heads: usize, d: usize, one: impl Fn(usize) -> Vec<f32> + Sync, out: &mut [f32]) {
+    let w = heads * d;
     let per_head: Vec<Vec<f32>> = if rayon::current_num_threads() == 1 || heads == 1 {
-        (0..heads).map(one).collect()
+        (0..heads).map(&one).collect()
     } else {
-        (0..heads).into_par_iter().map(one).collect()
+        (0..heads).into_par_iter().map(&one).collect()
     };
     for (h, o) in per_head.iter().enumerate() {
         for (i, oi) in o.chunks_exact(d).enumerate() {
@@ -681,16 +690,7 @@ fn gemm_heads(
         }
         o
     };
-    let per_head: Vec<Vec<f32>> = if rayon::current_num_threads() == 1 || heads == 1 {
-        (0..heads).map(one).collect()
-    } else {
-        (0..heads).into_par_iter().map(one).collect()
-    };
-    for (h, o) in per_head.iter().enumerate() {
-        for (i, oi) in o.chunks_exact(d).enumerate() {
-            out[i * w + h * d..i * w + (h + 1) * d].copy_from_slice(oi);
-        }
-    }
+    run_heads(heads, d, one, out);
 }
 
 /// One score row of [`gemm_heads`] in place: `p_j = exp(scale·s_j + bias_j −
