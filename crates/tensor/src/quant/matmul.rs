@@ -35,6 +35,13 @@ pub const GEMM_PANEL: usize = 128;
 /// task streams all packed activations (`4 · m · k` bytes) once, so wider
 /// panels than [`GEMM_PANEL`] cut that traffic; 10 tasks at `n = 2560`.
 pub const TILE_PANEL: usize = 256;
+/// Output channels per tile-prefill task for `n` outputs: [`TILE_PANEL`],
+/// or half of it when that would leave fewer than 6 tasks (Q-former layers,
+/// `n = 768`: 3 tasks keep one of two cores idle a third of the time, 6 do
+/// not). A function of the shape only, so results do not depend on threads.
+fn tile_panel(n: usize) -> usize {
+    if n.div_ceil(TILE_PANEL) < 6 { TILE_PANEL / 2 } else { TILE_PANEL }
+}
 /// Target weight bytes streamed per decode task: large enough to amortize
 /// rayon's per-task cost (~µs), small enough to balance two cores.
 const GEMV_TASK_BYTES: usize = 256 << 10;
@@ -89,8 +96,9 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
             }
         });
     } else if let Some(xt) = kernel.pack_tile_x(w.scheme(), x, m, k) {
-        out_mat.par_col_chunks_mut(TILE_PANEL).enumerate().for_each(|(c, o)| {
-            let (r0, nr) = (c * TILE_PANEL, o.ncols());
+        let panel = tile_panel(n);
+        out_mat.par_col_chunks_mut(panel).enumerate().for_each(|(c, o)| {
+            let (r0, nr) = (c * panel, o.ncols());
             let mut rows: Vec<&mut [f32]> =
                 o.row_iter_mut().map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut()).collect();
             kernel.tile_gemm(&xt, w.rows(r0, r0 + nr), &mut rows);
