@@ -536,10 +536,12 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], dims: AttnDims, scale: f32, ma
 
 /// [`attention`] over keys stored in two segments: logical key `j < n0` is
 /// row `j` of `(k0, v0)`, key `j ≥ n0` row `j − n0` of `(k1, v1)`;
-/// `dims.lk` counts both. Blocks and summation order follow the logical
-/// index, so the result is bit-identical to [`attention`] on the
-/// concatenation. Beam search keeps the prompt's keys once, shared by every
-/// beam, and each beam's generated keys in its own segment.
+/// `dims.lk` counts both. On the fused loop (below [`GEMM_MIN_LQ`] query
+/// rows) blocks and summation order follow the logical index, so the result
+/// is bit-identical to [`attention`] on the concatenation; on the GEMM path
+/// each segment is its own product, equal to the concatenation's up to
+/// rounding (tested). Beam search keeps the prompt's keys once, shared by
+/// every beam, and each beam's generated keys in its own segment.
 ///
 /// # Panics
 /// If a segment is shorter than its rows or `n0 > dims.lk`.
