@@ -610,7 +610,7 @@ fn attention_impl(
     }
     let keys = Keys { k0, v0, n0, k1, v1, w, d, scale, key_bias: mask.key_bias };
     if !per_row && !fused_only && lq >= GEMM_MIN_LQ {
-        gemm_heads(&keys, q, lq, heads, &|i| dims.visible(&mask, i), &mut out[..lq * w]);
+        gemm_heads(&keys, q, lq, heads, &|i| dims.visible(&mask, i), &mut out[..lq * w], avx2);
         return;
     }
     if !per_row {
@@ -643,7 +643,8 @@ fn attention_impl(
 /// elsewhere), `O_h = P·V_h / rowsum`, with the fused loop's per-score
 /// formula, f32 row sums and `1/l` scaling. Heads run in parallel, each
 /// sequentially, so results do not depend on the thread count; they differ
-/// from the fused loop's in the last bits (other summation orders).
+/// from the fused loop's in the last bits (other summation orders). `avx2`
+/// (only when `avx2_available()`) selects the AVX2 build of the row softmax.
 fn gemm_heads(
     keys: &Keys<'_>,
     q: &[f32],
@@ -651,9 +652,9 @@ fn gemm_heads(
     heads: usize,
     n: &(dyn Fn(usize) -> usize + Sync),
     out: &mut [f32],
+    avx2: bool,
 ) {
     use crate::matmul::{Strided, matmul_ab, matmul_abt};
-    let avx2 = avx2_available();
     let (d, w, n0) = (keys.d, keys.w, keys.n0);
     let nk = (0..lq).map(n).max().unwrap_or(0);
     let one = |h: usize| -> Vec<f32> {
@@ -674,7 +675,7 @@ fn gemm_heads(
         for (i, (row, li)) in s.chunks_exact_mut(nk).zip(&mut l).enumerate() {
             #[cfg(target_arch = "x86_64")]
             if avx2 {
-                // SAFETY: `avx2` is only true when `avx2_available()`.
+                // SAFETY: the caller passes `avx2` only when `avx2_available()`.
                 *li = unsafe { softmax_row_avx2(row, n(i), keys.scale, keys.key_bias) };
                 continue;
             }
