@@ -40,7 +40,8 @@ pub struct BenchArgs {
     pub json: bool,
     /// Also compare the next-token logits at every position of fixed prompts with a reference:
     /// `f32` (the f32 twin of a named random shape) or an OPT model directory (e.g. the checkpoint a
-    /// quantized directory was made from). Prints top-1 agreement and max |Δlogit| / max |logit|.
+    /// quantized directory was made from). Prints top-1 agreement and max |Δlogit| / max |logit|,
+    /// for the prefill path (all positions at once) and the decode path (one position per step).
     #[arg(long, value_name = "f32|DIR")]
     pub accuracy_vs: Option<String>,
 }
@@ -62,9 +63,18 @@ const ACCURACY_TEXTS: [&str; 10] = [
 const ACCURACY_PROMPTS: usize = 4;
 const ACCURACY_LEN: usize = 64;
 
-/// (top-1 agreement, max |Δlogit| / max |reference logit|, positions) of `model` against
-/// `reference` over every position of the accuracy prompts.
-fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<(f64, f64, usize)> {
+/// Agreement of a model's next-token logits with a reference's over every position of the
+/// accuracy prompts: top-1 agreement and max |Δlogit| / max |reference logit|.
+struct Accuracy {
+    positions: usize,
+    /// The model's prefill path (all positions in one forward).
+    prefill: (f64, f64),
+    /// The model's decode path (one position per forward on a growing cache: the GEMV kernels).
+    decode: (f64, f64),
+}
+
+/// [`Accuracy`] of `model` against `reference` (whose logits come from its prefill path).
+fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<Accuracy> {
     let v = model.vocab_size();
     if reference.vocab_size() != v {
         bail!("--accuracy-vs: the reference has {} logits, the model {v}", reference.vocab_size());
@@ -80,19 +90,42 @@ fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<(f64, 
         let mut cache = m.new_cache(1, ids.len());
         Ok(m.forward(&prefix.embeds, 1, ids.len(), &mut cache, true, None)?)
     };
+    let decode_logits = |m: &OptModel, ids: &[u32]| -> Result<Vec<f32>> {
+        if ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        let prefix = Prefix::from_ids(m, ids)?;
+        let d = prefix.embeds.len() / ids.len();
+        let mut cache = m.new_cache(1, ids.len());
+        let mut out = Vec::with_capacity(ids.len() * v);
+        for e in prefix.embeds.chunks_exact(d) {
+            out.extend(m.forward(e, 1, 1, &mut cache, true, None)?);
+        }
+        Ok(out)
+    };
     let argmax = |x: &[f32]| (0..x.len()).fold(0, |b, i| if x[i] > x[b] { i } else { b });
-    let (mut agree, mut total, mut worst) = (0usize, 0usize, 0.0f64);
-    for ids in &prompts {
-        let (got, want) = (logits(model, ids)?, logits(reference, ids)?);
+    // (agreeing positions, worst relative |Δlogit|) of `got` against `want`.
+    let compare = |got: &[f32], want: &[f32]| {
+        let (mut agree, mut worst) = (0usize, 0.0f64);
         for (g, w) in got.chunks_exact(v).zip(want.chunks_exact(v)) {
-            total += 1;
             agree += usize::from(argmax(g) == argmax(w));
             let scale = w.iter().fold(0.0f32, |m, x| m.max(x.abs())).max(f32::MIN_POSITIVE);
             let d = g.iter().zip(w).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
             worst = worst.max(f64::from(d / scale));
         }
+        (agree, worst)
+    };
+    let (mut total, mut pre, mut dec) = (0usize, (0usize, 0.0f64), (0usize, 0.0f64));
+    for ids in &prompts {
+        let want = logits(reference, ids)?;
+        total += want.len() / v;
+        for (acc, got) in [(&mut pre, logits(model, ids)?), (&mut dec, decode_logits(model, ids)?)] {
+            let (a, w) = compare(&got, &want);
+            *acc = (acc.0 + a, acc.1.max(w));
+        }
     }
-    Ok((agree as f64 / total.max(1) as f64, worst, total))
+    let rate = |a: usize| a as f64 / total.max(1) as f64;
+    Ok(Accuracy { positions: total, prefill: (rate(pre.0), pre.1), decode: (rate(dec.0), dec.1) })
 }
 
 /// (hidden, layers, heads, ffn) of the released OPT models (ARCH_SPEC §2.1).
@@ -278,9 +311,10 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         "weight_bytes_per_token": bytes, "decode_gb_s": bytes * decode_tok_s / 1e9,
         "peak_rss_bytes": peak_rss(),
     });
-    if let Some((rdir, (top1, dlogit, positions))) = &acc {
-        report["accuracy"] = json!({"reference": rdir, "positions": positions, "top1_agreement": top1,
-            "max_dlogit_rel": dlogit});
+    if let Some((rdir, acc)) = &acc {
+        report["accuracy"] = json!({"reference": rdir, "positions": acc.positions,
+            "top1_agreement": acc.prefill.0, "max_dlogit_rel": acc.prefill.1,
+            "decode_top1_agreement": acc.decode.0, "decode_max_dlogit_rel": acc.decode.1});
     }
     if a.json {
         println!("{report}");
@@ -296,10 +330,14 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             bytes * decode_tok_s / 1e9,
             peak_rss().unwrap_or(0) as f64 / (1u64 << 30) as f64
         );
-        if let Some((rdir, (top1, dlogit, positions))) = &acc {
+        if let Some((rdir, acc)) = &acc {
             println!(
-                "accuracy vs {rdir}: top-1 agreement {:.2} % over {positions} positions, max |Δlogit| / max |logit| {dlogit:.2e}",
-                100.0 * top1
+                "accuracy vs {rdir} over {} positions: prefill top-1 agreement {:.2} %, max |Δlogit| / max |logit| {:.2e}; decode {:.2} %, {:.2e}",
+                acc.positions,
+                100.0 * acc.prefill.0,
+                acc.prefill.1,
+                100.0 * acc.decode.0,
+                acc.decode.1
             );
         }
     }

@@ -1,7 +1,9 @@
 //! Accuracy of each weight format against f32, on the fixture prompts: top-1
 //! agreement of the next-token distribution at every prefix position, and the
 //! largest |Δlogit| relative to the largest |logit|. Printed, and checked with
-//! a tolerance per format.
+//! a tolerance per format, for the prefill path (all positions at once) and
+//! the decode path (one position per step: the GEMV kernels, for int8 the
+//! fixed-point VNNI kernel where the CPU has it).
 
 mod common;
 
@@ -43,6 +45,23 @@ fn logits(model: &OptModel, prompts: &[Vec<u32>]) -> Vec<Vec<f32>> {
     })
 }
 
+/// The same logits from the decode path: one position per forward (m = 1,
+/// the GEMV kernels) on a growing cache.
+fn decode_logits(model: &OptModel, prompts: &[Vec<u32>]) -> Vec<Vec<f32>> {
+    let pool = ThreadPool::new(2).unwrap();
+    pool.install(|| {
+        prompts
+            .iter()
+            .map(|ids| {
+                let p = Prefix::from_ids(model, ids).unwrap();
+                let d = p.embeds.len() / ids.len();
+                let mut cache = model.new_cache(1, ids.len());
+                p.embeds.chunks_exact(d).flat_map(|e| model.forward(e, 1, 1, &mut cache, true, None).unwrap()).collect()
+            })
+            .collect()
+    })
+}
+
 fn argmax(x: &[f32]) -> usize {
     (0..x.len()).fold(0, |b, i| if x[i] > x[b] { i } else { b })
 }
@@ -69,25 +88,27 @@ fn each_format_stays_close_to_f32() {
             let qdir = quantize(&dir, fmt);
             let (q, _) = OptModel::from_dir(&qdir).unwrap();
             assert_eq!(q.scheme().name(), fmt, "{name}: fc1 should be stored as {fmt}");
-            let got = logits(&q, &prompts);
-            let (mut agree, mut total, mut max_d, mut max_abs) = (0, 0, 0.0f32, 0.0f32);
-            for (a, b) in got.iter().zip(&want) {
-                for (ra, rb) in a.chunks_exact(v).zip(b.chunks_exact(v)) {
-                    agree += usize::from(argmax(ra) == argmax(rb));
-                    total += 1;
-                    for (x, y) in ra.iter().zip(rb) {
-                        max_d = max_d.max((x - y).abs());
-                        max_abs = max_abs.max(y.abs());
+            for (path, got) in [("prefill", logits(&q, &prompts)), ("decode", decode_logits(&q, &prompts))] {
+                let (mut agree, mut total, mut max_d, mut max_abs) = (0, 0, 0.0f32, 0.0f32);
+                for (a, b) in got.iter().zip(&want) {
+                    assert_eq!(a.len(), b.len(), "{name} {fmt} {path}: logits");
+                    for (ra, rb) in a.chunks_exact(v).zip(b.chunks_exact(v)) {
+                        agree += usize::from(argmax(ra) == argmax(rb));
+                        total += 1;
+                        for (x, y) in ra.iter().zip(rb) {
+                            max_d = max_d.max((x - y).abs());
+                            max_abs = max_abs.max(y.abs());
+                        }
                     }
                 }
+                let rate = agree as f64 / total as f64;
+                let rel = max_d / max_abs;
+                println!(
+                    "{name} {fmt} {path}: top-1 agreement {agree}/{total} = {rate:.3}, max |Δlogit| {max_d:.4} ({rel:.2e} of max |logit| {max_abs:.1})"
+                );
+                assert!(rate >= min_agree, "{name} {fmt} {path}: top-1 agreement {rate:.3} < {min_agree}");
+                assert!(rel <= max_rel, "{name} {fmt} {path}: relative max |Δlogit| {rel:.2e} > {max_rel:e}");
             }
-            let rate = agree as f64 / total as f64;
-            let rel = max_d / max_abs;
-            println!(
-                "{name} {fmt}: top-1 agreement {agree}/{total} = {rate:.3}, max |Δlogit| {max_d:.4} ({rel:.2e} of max |logit| {max_abs:.1})"
-            );
-            assert!(rate >= min_agree, "{name} {fmt}: top-1 agreement {rate:.3} < {min_agree}");
-            assert!(rel <= max_rel, "{name} {fmt}: relative max |Δlogit| {rel:.2e} > {max_rel:e}");
             let _ = std::fs::remove_dir_all(&qdir);
         }
     }

@@ -82,6 +82,15 @@ fn amx_tol(k: usize, p: f64) -> f64 {
     (3.0 * 2f64.powi(-18) + (3 * k + 64) as f64 * 2f64.powi(-24)) * p + 1e-30
 }
 
+/// `QMAX` of `kernels/fixed.rs`: the fixed-point decode GEMV's activation steps.
+const FIXED_QMAX: f64 = ((1 << 23) - 1) as f64;
+
+/// Whether `kernel` runs the decode GEMV of `scheme` on fixed-point
+/// activations (per-channel int8 on AVX-512 VNNI), whose error bound is its own.
+fn name_fixed_point(kernel: Kernel, scheme: QuantScheme) -> bool {
+    kernel.decode_name(scheme).contains("fx24")
+}
+
 #[test]
 fn every_kernel_matches_scalar_twin() {
     let kernels = available_kernels();
@@ -142,6 +151,31 @@ fn every_kernel_matches_scalar_twin() {
                         if m > GEMV_MAX_M {
                             let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
                             assert!(same, "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical");
+                            continue;
+                        }
+                        if name_fixed_point(kernel, scheme) {
+                            // Activations rounded to 24-bit fixed point per row, exact
+                            // integer sums (`kernels/fixed.rs`): within half a step of
+                            // each activation, times Σ|w|, of the exact f64 product.
+                            for i in 0..m {
+                                let max = x[i * k..(i + 1) * k].iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+                                for r in 0..n {
+                                    let exact: f64 =
+                                        (0..k).map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64).sum::<f64>()
+                                            + bias.map_or(0.0, |b| b[r] as f64);
+                                    let l1: f64 = (0..k).map(|j| (wf[r * k + j] as f64).abs()).sum();
+                                    let p = abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64);
+                                    let tol =
+                                        0.5 * max / FIXED_QMAX * l1 * (1.0 + 1e-6) + 4.0 * f32::EPSILON as f64 * p;
+                                    let a = got[i * n + r] as f64;
+                                    assert!(
+                                        (a - exact).abs() <= tol + 1e-30,
+                                        "{} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs exact {exact} (tol {tol:e})",
+                                        kernel.decode_name(scheme)
+                                    );
+                                }
+                            }
+                            cases += 1;
                             continue;
                         }
                         for i in 0..m {

@@ -184,7 +184,9 @@ fn quickbench_small_m() {
 
 /// Decode bandwidth from DRAM: like a real model, GEMV over many distinct
 /// matrices (~1.5 GB of weights in total, far beyond any cache), each a
-/// zero-copy view into one big byte buffer as it would be in an mmap.
+/// zero-copy view into one big byte buffer as it would be in an mmap, at
+/// OPT-2.7B's three decode shapes. `QB_M=5` runs 5 activation rows (beams)
+/// instead of 1.
 #[test]
 #[ignore]
 fn quickbench_dram() {
@@ -212,63 +214,66 @@ fn quickbench_dram() {
     };
     println!("STREAM triad (2 threads, 3 x 512 MiB): {triad:.1} GB/s wall, {triad_cpu:.1} GB/s per CPU-time");
     let kernel = Kernel::best();
-    let (n, k) = (10240, 2560);
-    let w = random(n * k);
-    let x = random(k);
-    for scheme in [
-        QuantScheme::F32,
-        QuantScheme::F16,
-        QuantScheme::BF16,
-        QuantScheme::Int8 { group: 0 },
-        QuantScheme::Int8 { group: 128 },
-        QuantScheme::Int4 { group: 32 },
-        QuantScheme::Int4 { group: 128 },
-    ] {
-        // `QB_SCHEMES=int8,int4-g32` restricts the run to those schemes.
-        if let Ok(f) = std::env::var("QB_SCHEMES")
-            && !f.split(',').any(|f| f == scheme.name())
-        {
-            continue;
-        }
-        let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
-        let (d, s) = (q.data_bytes(), q.scale_bytes());
-        let per = (d.len() + s.len()).next_multiple_of(64);
-        let copies = (1_000_000_000 / per).max(2);
-        let mut buf = vec![0u32; per * copies / 4]; // 4-byte aligned
-        let bytes: &mut [u8] = bytemuck_bytes(&mut buf);
-        for c in 0..copies {
-            bytes[c * per..c * per + d.len()].copy_from_slice(&d);
-            bytes[c * per + d.len()..c * per + d.len() + s.len()].copy_from_slice(&s);
-        }
-        let bytes: &[u8] = bytes;
-        let views: Vec<QMatrix> = (0..copies)
-            .map(|c| {
-                let (dd, ss) = bytes[c * per..].split_at(d.len());
-                QMatrix::from_bytes(scheme, n, k, dd, &ss[..s.len()]).unwrap()
-            })
-            .collect();
-        assert!(views.iter().all(|v| v.is_borrowed()));
-        let mut out = vec![0.0f32; n];
-        // 10 passes over ~1 GB per run: long enough for the CPU-time ticks.
-        let (secs, cpu) = best_wall_cpu(3, 2.0, || {
-            for _ in 0..10 {
-                two.install(|| {
-                    for v in &views {
-                        matmul_q_with(kernel, &x, v, None, &mut out, 1);
-                    }
-                })
+    // OPT-2.7B's decode shapes: q/k/v/out_proj, fc1, fc2.
+    for (label, n, k) in [("attn", 2560, 2560), ("fc1", 10240, 2560), ("fc2", 2560, 10240)] {
+        let w = random(n * k);
+        let m: usize = std::env::var("QB_M").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let x = random(m * k);
+        for scheme in [
+            QuantScheme::F32,
+            QuantScheme::F16,
+            QuantScheme::BF16,
+            QuantScheme::Int8 { group: 0 },
+            QuantScheme::Int8 { group: 128 },
+            QuantScheme::Int4 { group: 32 },
+            QuantScheme::Int4 { group: 128 },
+        ] {
+            // `QB_SCHEMES=int8,int4-g32` restricts the run to those schemes.
+            if let Ok(f) = std::env::var("QB_SCHEMES")
+                && !f.split(',').any(|f| f == scheme.name())
+            {
+                continue;
             }
-        });
-        let bytes = (10 * copies * q.weight_bytes()) as f64;
-        let (gbs, gbs_cpu) = (bytes / secs / 1e9, bytes / cpu / 1e9);
-        println!(
-            "{:<24} {:<10} {copies:3} x fc1: wall {gbs:5.1} GB/s ({:3.0}% of triad) | per CPU-time {gbs_cpu:5.1} GB/s ({:3.0}% of triad, {:3.0}% of 27.5)",
-            kernel.name(scheme),
-            scheme.name(),
-            100.0 * gbs / triad,
-            100.0 * gbs_cpu / triad_cpu,
-            100.0 * gbs_cpu / 27.5
-        );
+            let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+            let (d, s) = (q.data_bytes(), q.scale_bytes());
+            let per = (d.len() + s.len()).next_multiple_of(64);
+            let copies = (1_000_000_000 / per).max(2);
+            let mut buf = vec![0u32; per * copies / 4]; // 4-byte aligned
+            let bytes: &mut [u8] = bytemuck_bytes(&mut buf);
+            for c in 0..copies {
+                bytes[c * per..c * per + d.len()].copy_from_slice(&d);
+                bytes[c * per + d.len()..c * per + d.len() + s.len()].copy_from_slice(&s);
+            }
+            let bytes: &[u8] = bytes;
+            let views: Vec<QMatrix> = (0..copies)
+                .map(|c| {
+                    let (dd, ss) = bytes[c * per..].split_at(d.len());
+                    QMatrix::from_bytes(scheme, n, k, dd, &ss[..s.len()]).unwrap()
+                })
+                .collect();
+            assert!(views.iter().all(|v| v.is_borrowed()));
+            let mut out = vec![0.0f32; m * n];
+            // 10 passes over ~1 GB per run: long enough for the CPU-time ticks.
+            let (secs, cpu) = best_wall_cpu(3, 2.0, || {
+                for _ in 0..10 {
+                    two.install(|| {
+                        for v in &views {
+                            matmul_q_with(kernel, &x, v, None, &mut out, m);
+                        }
+                    })
+                }
+            });
+            let bytes = (10 * copies * q.weight_bytes()) as f64;
+            let (gbs, gbs_cpu) = (bytes / secs / 1e9, bytes / cpu / 1e9);
+            println!(
+                "{:<24} {:<10} {copies:3} x {label:<4} {n}x{k}: wall {gbs:5.1} GB/s ({:3.0}% of triad) | per CPU-time {gbs_cpu:5.1} GB/s ({:3.0}% of triad, {:3.0}% of 27.5)",
+                kernel.decode_name(scheme),
+                scheme.name(),
+                100.0 * gbs / triad,
+                100.0 * gbs_cpu / triad_cpu,
+                100.0 * gbs_cpu / 27.5
+            );
+        }
     }
 }
 

@@ -2,7 +2,9 @@
 //!
 //! * **Decode / small m** (`m <= GEMV_MAX_M`): the kernel's GEMV streams
 //!   each weight row once per task and dots it with every row of `x`
-//!   (a task's rows stay in L2 across the `m` passes).
+//!   (a task's rows stay in L2 across the `m` passes). Per-channel int8 on
+//!   AVX-512 VNNI packs `x` once per call as 24-bit fixed point and runs
+//!   integer dot products (`kernels/fixed.rs`).
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -86,11 +88,15 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
     if m <= GEMV_MAX_M {
         let rows = gemv_task_rows(w);
+        let xp = kernel.pack_gemv_x(w.scheme(), x, m, k);
         out_mat.par_col_chunks_mut(rows).enumerate().for_each(|(c, o)| {
             let (r0, nr) = (c * rows, o.ncols());
             let mut rows: Vec<&mut [f32]> =
                 o.row_iter_mut().map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut()).collect();
-            kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows);
+            match &xp {
+                Some(xp) => kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), &mut rows),
+                None => kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows),
+            }
             for o_i in rows {
                 add_bias(o_i, bias, r0);
             }

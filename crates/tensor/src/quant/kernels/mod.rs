@@ -10,6 +10,10 @@
 //!   GEMM (`Kernel::pack_tile_x`, `Kernel::tile_gemm`); decode, dequant
 //!   and every float scheme run the AVX-512 code, so `AVBLIP_KERNEL=avx512`
 //!   is exactly the kernel without the tiles.
+//! * On CPUs with AVX-512 VNNI, `avx512` and `amx` run the per-channel int8
+//!   decode GEMV on fixed-point activations (`Kernel::pack_gemv_x`,
+//!   `Kernel::gemv_fixed`, see `fixed.rs`): bit-identical to its scalar twin
+//!   `fixed::gemv_i8`, and within `2⁻²⁴ · max|x| · Σ|w|` of the f32 product.
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
 //!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
 //!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
@@ -25,6 +29,7 @@ use std::sync::OnceLock;
 
 use crate::quant::format::{QuantError, QuantScheme, Rows};
 
+pub(crate) mod fixed;
 pub(crate) mod scalar;
 #[cfg(target_arch = "x86_64")]
 mod x86_64_amx;
@@ -171,6 +176,52 @@ impl Kernel {
             QuantScheme::Int4 { .. } => 4,
         };
         NAMES[self.kind() as usize][dtype]
+    }
+
+    /// Name of the code path that runs the decode GEMV (`m <= GEMV_MAX_M`)
+    /// of `scheme`: the VNNI fixed-point kernel for per-channel int8 where
+    /// the CPU has it (`x86_64-i8fx24-avx512vnni`), else the AVX-512 code
+    /// for `amx`, else [`Kernel::name`].
+    pub fn decode_name(&self, scheme: QuantScheme) -> &'static str {
+        match (self.inner, scheme) {
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Avx512(isa), QuantScheme::Int8 { group: 0 }) if isa.has_vnni() => "x86_64-i8fx24-avx512vnni",
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), QuantScheme::Int8 { group: 0 }) if isa.avx512().has_vnni() => "x86_64-i8fx24-avx512vnni",
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), _) => Kernel { inner: Inner::Avx512(isa.avx512()) }.name(scheme),
+            _ => self.name(scheme),
+        }
+    }
+
+    /// Packs `x[m, k]` as fixed point for [`Kernel::gemv_fixed`] if this
+    /// kernel runs the decode GEMV of `scheme` that way (per-channel int8
+    /// on AVX-512 VNNI, see `fixed.rs`); `None` means [`Kernel::gemv`].
+    pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::FixedX> {
+        let vnni = match self.inner {
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx512(isa) => isa.has_vnni(),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(isa) => isa.avx512().has_vnni(),
+            _ => false,
+        };
+        if vnni && scheme == (QuantScheme::Int8 { group: 0 }) { fixed::FixedX::pack(x, m, k) } else { None }
+    }
+
+    /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every
+    /// activation row packed in `xp` (`out.len()` of them).
+    ///
+    /// # Panics
+    /// If `xp` did not come from [`Kernel::pack_gemv_x`] of this kernel, or
+    /// as [`Kernel::gemv`].
+    pub(crate) fn gemv_fixed(&self, xp: &fixed::FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+        match self.inner {
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx512(isa) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(isa) => x86_64_avx512::gemv_fixed(isa.avx512(), xp, w, out),
+            _ => panic!("gemv_fixed: {} has no fixed-point GEMV", self.kind().name()),
+        }
     }
 
     /// `out[i][r] = dot(x[i*k..(i+1)*k], W[r])` for the rows in `w` (no

@@ -2,8 +2,11 @@
 //!
 //! Weights are widened to f32 in registers and multiplied with f32
 //! activations by FMA (weight-only quantization: OPT's activation outliers
-//! rule out int8 activations, so VNNI's int8·int8 dot products do not apply).
-//! Decode is memory-bound; these loops only have to keep up with DRAM.
+//! rule out int8 activations). Decode is memory-bound; these loops only have
+//! to keep up with DRAM, which the widening (three uops per 16 weights) barely
+//! does on two cores. So per-channel int8 decode on CPUs with AVX-512 VNNI runs
+//! [`gemv_fixed`] instead: activations as 24-bit fixed point split into three
+//! bytes (`fixed.rs`), 64 weights per `vpdpbusd` and digit, exact integer sums.
 //!
 //! * Four rows share each activation load (`R = 4`, then `R = 1` for the
 //!   remainder), and two activation rows share each widened weight vector
@@ -34,12 +37,14 @@ use std::cell::RefCell;
 
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
+use super::fixed::{DIGITS, FixedX};
 use crate::quant::format::Rows;
 
-/// Proof that the CPU supports AVX-512 F/BW/VL, AVX2, FMA and F16C.
+/// Proof that the CPU supports AVX-512 F/BW/VL, AVX2, FMA and F16C, and
+/// whether it also has AVX-512 VNNI (for the fixed-point int8 GEMV).
 #[derive(Clone, Copy, Debug)]
 pub struct Avx512Isa {
-    _private: (),
+    vnni: bool,
 }
 
 impl Avx512Isa {
@@ -52,7 +57,12 @@ impl Avx512Isa {
             && is_x86_feature_detected!("avx2")
             && is_x86_feature_detected!("fma")
             && is_x86_feature_detected!("f16c");
-        ok.then_some(Avx512Isa { _private: () })
+        ok.then(|| Avx512Isa { vnni: is_x86_feature_detected!("avx512vnni") })
+    }
+
+    /// Whether [`gemv_fixed`] can run here (AVX-512 VNNI).
+    pub fn has_vnni(self) -> bool {
+        self.vnni
     }
 }
 
@@ -716,4 +726,199 @@ pub(super) fn dequant(_isa: Avx512Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
     super::check_rows(k, w, dst.len() / k);
     // SAFETY: `_isa` proves the target features; `check_rows` passed.
     unsafe { dequant_impl(k, w, dst) }
+}
+
+/// How far ahead of each weight row [`dot_rows_vnni`] prefetches (bytes).
+/// `quickbench_dram`, one run: none 16–18 GB/s, 1 KB 19–22, 2–4 KB 19–24.
+const VNNI_PF_BYTES: usize = 2048;
+
+/// VNNI fixed-point int8 GEMV (see `fixed.rs`): for `RR` weight rows of
+/// stride `k` and `MX` activation rows (digit planes at `d[i]`, plane
+/// stride `kp`), the per-digit sums `[i][r][digit]`. The weight tail
+/// (`k % 64`) is a masked load; the digit planes are zero-padded to `kp`.
+///
+/// # Safety
+/// `w..w+RR*k` readable, each `d[i]..d[i]+DIGITS*kp` readable, `k <= kp`,
+/// `kp % 64 == 0`; AVX-512 F/BW and VNNI present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_vnni<const RR: usize, const MX: usize>(
+    d: [*const u8; MX],
+    kp: usize,
+    k: usize,
+    w: *const i8,
+) -> [[[i32; DIGITS]; RR]; MX] {
+    let mut acc = [[[_mm512_setzero_si512(); DIGITS]; RR]; MX];
+    let ahead = w.cast::<u8>().wrapping_add(VNNI_PF_BYTES);
+    let mut j = 0;
+    while j + 64 <= k {
+        // SAFETY: j + 64 <= k <= kp; as the caller guarantees.
+        unsafe { vnni_step(&mut acc, d, kp, w, k, j, None) };
+        for r in 0..RR {
+            // A prefetch is a hint: it never faults, any address is fine.
+            _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(r * k + j).cast());
+        }
+        j += 64;
+    }
+    if j < k {
+        // SAFETY: the mask covers bytes j..k of each row; j < k <= kp.
+        unsafe { vnni_step(&mut acc, d, kp, w, k, j, Some(u64::MAX >> (64 - (k - j)))) };
+    }
+    // Plain loops: a closure here would not inherit the target features.
+    let mut out = [[[0; DIGITS]; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            for t in 0..DIGITS {
+                out[i][r][t] = _mm512_reduce_add_epi32(acc[i][r][t]);
+            }
+        }
+    }
+    out
+}
+
+/// One 64-byte step of [`dot_rows_vnni`] at `j`: `mask` (the tail) selects
+/// the weight bytes to read.
+///
+/// # Safety
+/// As [`dot_rows_vnni`], and `j + 64 <= kp`; without a mask `j + 64 <= k`,
+/// with one only the bytes of `j..k` selected.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+#[inline]
+unsafe fn vnni_step<const RR: usize, const MX: usize>(
+    acc: &mut [[[__m512i; DIGITS]; RR]; MX],
+    d: [*const u8; MX],
+    kp: usize,
+    w: *const i8,
+    k: usize,
+    j: usize,
+    mask: Option<__mmask64>,
+) {
+    let bias = _mm512_set1_epi8(i8::MIN);
+    let mut wv = [_mm512_setzero_si512(); RR];
+    for (r, v) in wv.iter_mut().enumerate() {
+        // SAFETY: row r's bytes j..j+64 (or the masked ones below k) exist.
+        let p = unsafe { w.add(r * k + j) };
+        *v = match mask {
+            // SAFETY: see above.
+            None => unsafe { _mm512_loadu_si512(p.cast()) },
+            // SAFETY: see above; masked-off bytes are not read.
+            Some(mk) => unsafe { _mm512_maskz_loadu_epi8(mk, p) },
+        };
+    }
+    let mut wu = [_mm512_setzero_si512(); RR];
+    for r in 0..RR {
+        wu[r] = _mm512_xor_si512(wv[r], bias); // q + 128 as u8
+    }
+    // Each activation row's three digit vectors are loaded once per step
+    // and used for all RR weight rows; loading them next to their use keeps
+    // the accumulators in registers.
+    for i in 0..MX {
+        // SAFETY: j + 64 <= kp: inside row i's digit planes.
+        let (d0, d1, d2) = unsafe {
+            let p = d[i].add(j);
+            (
+                _mm512_loadu_si512(p.cast()),
+                _mm512_loadu_si512(p.add(kp).cast()),
+                _mm512_loadu_si512(p.add(2 * kp).cast()),
+            )
+        };
+        for r in 0..RR {
+            acc[i][r][0] = _mm512_dpbusd_epi32(acc[i][r][0], d0, wv[r]);
+            acc[i][r][1] = _mm512_dpbusd_epi32(acc[i][r][1], d1, wv[r]);
+            acc[i][r][2] = _mm512_dpbusd_epi32(acc[i][r][2], wu[r], d2);
+        }
+    }
+}
+
+/// Activation rows per VNNI pass over a task's weights (beams: 5 = 3 + 2;
+/// the second pass reads the weights from L2). More rows per pass would
+/// leave one weight row per block, and the digit vectors, 3 bytes per
+/// activation per weight row, then stream from L2 faster than it serves.
+const VNNI_MX_MAX: usize = 3;
+
+/// Weight rows per VNNI block for `mx` activation rows: `3 · mx · rb`
+/// accumulators, `2 · rb` weight vectors and 3 digit vectors fit the 32
+/// registers. One row at a time for greedy decode: a task's rows are then
+/// one sequential stream, which with [`VNNI_PF_BYTES`] of software prefetch
+/// measured faster than 4 or 8 interleaved rows (`quickbench_dram`,
+/// 2560×2560 and 10240×2560: 19–23 vs 17–22 GB/s). Results do not depend on
+/// it (the sums are exact integers).
+const fn vnni_block_rows(mx: usize) -> usize {
+    match mx {
+        2 => 3,
+        3 => 2,
+        _ => 1,
+    }
+}
+
+/// [`gemv_fixed`] for `MX` activation rows starting at row `i0` of `xp`.
+///
+/// # Safety
+/// `check_rows(k, w, n)` passed for `n = outs[0].len()` and every `outs[i]`
+/// has that length; `i0 + MX <= xp.m()`; VNNI present.
+unsafe fn gemv_fixed_mx<const MX: usize>(xp: &FixedX, i0: usize, q: &[i8], s: &[f32], outs: &mut [&mut [f32]; MX]) {
+    let (k, kp) = (xp.k(), xp.kp());
+    let d: [*const u8; MX] = core::array::from_fn(|i| xp.planes(i0 + i).as_ptr());
+    let n = outs[0].len();
+    let mut r0 = 0;
+    macro_rules! block {
+        ($rb:expr) => {
+            while n - r0 >= $rb {
+                // SAFETY: rows r0..r0+$rb < n of `q` hold k weights each
+                // (`check_rows`); the planes and VNNI as the caller guarantees.
+                let v = unsafe { dot_rows_vnni::<{ $rb }, MX>(d, kp, k, q.as_ptr().add(r0 * k)) };
+                for i in 0..MX {
+                    for r in 0..$rb {
+                        outs[i][r0 + r] = xp.finish(i0 + i, xp.combine(i0 + i, v[i][r]), s[r0 + r]);
+                    }
+                }
+                r0 += $rb;
+            }
+        };
+    }
+    match vnni_block_rows(MX) {
+        3 => block!(3),
+        2 => block!(2),
+        _ => {}
+    }
+    block!(1);
+}
+
+/// `out[i][r] = W[r] · x_i` for per-channel int8 rows `w` and the
+/// fixed-point activations `xp` (`out.len() == xp.m()`), with `vpdpbusd`.
+/// Bit-identical to `fixed::gemv_i8`.
+///
+/// # Panics
+/// If the CPU lacks VNNI, `w` is not per-channel int8, or the shapes do
+/// not match (as [`gemv`]).
+pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    assert!(isa.vnni, "gemv_fixed: the CPU has no AVX-512 VNNI");
+    let Rows::I8(q, s) = w else { panic!("gemv_fixed: per-channel int8 weights only") };
+    let (m, k) = (out.len(), xp.k());
+    assert_eq!(m, xp.m(), "gemv_fixed: {m} output rows for {} activation rows", xp.m());
+    if m == 0 {
+        return;
+    }
+    let n = out[0].len();
+    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
+    super::check_rows(k, w, n);
+    let mut i = 0;
+    while i < m {
+        let mx = (m - i).min(VNNI_MX_MAX);
+        macro_rules! group {
+            ($mx:literal) => {{
+                let mut it = out[i..i + $mx].iter_mut();
+                let mut outs: [&mut [f32]; $mx] = core::array::from_fn(|_| &mut **it.next().expect("rows"));
+                // SAFETY: `check_rows` passed for n rows, all outputs have n
+                // values, rows i..i+mx exist in `xp`, and `isa.vnni` holds.
+                unsafe { gemv_fixed_mx::<$mx>(xp, i, q, s, &mut outs) }
+            }};
+        }
+        match mx {
+            1 => group!(1),
+            2 => group!(2),
+            _ => group!(3),
+        }
+        i += mx;
+    }
 }

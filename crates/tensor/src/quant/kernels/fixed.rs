@@ -1,0 +1,310 @@
+//! Fixed-point activations for the per-channel int8 decode GEMV on VNNI
+//! (`vpdpbusd`), and its scalar twin.
+//!
+//! Widening every int8 weight to f32 (`vpmovsxbd` + `vcvtdq2ps`) before an
+//! FMA costs three vector uops per 16 weights, which caps the f32-activation
+//! GEMV near DRAM speed on two cores. VNNI multiplies 64 byte pairs in one uop
+//! instead, so the activations are turned into integers once per call:
+//!
+//! * each activation row `x` (length `k`) is rounded to
+//!   `x_q[j] = round(x[j] / s)` with `s = max_j |x[j]| / QMAX`, `QMAX = 2²³ − 1`
+//!   (24-bit fixed point, the width of an f32 significand, relative to the
+//!   row's largest magnitude);
+//! * `out[r] = ((Σ_j q[r][j] · x_q[j]) · s · w_s[r])`, the integer sum exact
+//!   (i64), the scales multiplied in f64 and rounded once to f32.
+//!
+//! The integer sum is exact, so every way of computing it (this twin, the
+//! VNNI kernel with any row blocking, any thread count or batch size) gives
+//! bit-identical outputs. Against the exact product of the int8 weights with
+//! the f32 activations, the only error is the rounding of `x`:
+//! `|out − exact| ≤ ½ · s · w_s[r] · Σ_j |q[r][j]|` (plus the final f32
+//! rounding), i.e. at most `2⁻²⁴ · max|x| · Σ_j |w[r][j]|`, far below the
+//! weights' own int8 rounding. This is not int8 activation quantization
+//! (which OPT's outlier channels break): 24 bits are kept per row.
+//!
+//! VNNI multiplies unsigned bytes by signed bytes, so `x_q` is split into
+//! bytes `x_q = d₀ + 2⁸·d₁ + 2¹⁶·d₂` with `d₀, d₁ ∈ [0, 255]` (unsigned, against
+//! the signed weights) and `d₂ ∈ [−128, 127]`. For the top digit the roles
+//! swap and the weights are made unsigned by adding 128 (`xor 0x80`):
+//! `Σ q·d₂ = Σ (q + 128)·d₂ − 128 · Σ d₂`, with `Σ d₂` computed here once.
+//!
+//! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
+//! `None`): the caller then runs the f32 kernel, which propagates them.
+
+#[cfg(test)]
+use crate::quant::format::Rows;
+
+/// Largest `|x_q|`: 24-bit signed fixed point.
+pub(crate) const QMAX: i32 = (1 << 23) - 1;
+/// Bytes per fixed-point value (digit planes per row).
+pub(crate) const DIGITS: usize = 3;
+/// Digit planes are padded with zeros to a multiple of this (one `zmm`).
+pub(crate) const PAD: usize = 64;
+/// Longest row the kernels accept: each digit's sum over `k` products
+/// (`|d · q| ≤ 255 · 128`) must fit an i32 (`32640 · 65536 < 2³¹`).
+pub(crate) const MAX_K: usize = 1 << 16;
+
+/// `m` activation rows as 24-bit fixed point, for [`gemv_i8`] and the VNNI
+/// kernel. See the module docs.
+pub(crate) struct FixedX {
+    m: usize,
+    k: usize,
+    kp: usize,
+    /// `x_q`, `m × k`.
+    xq: Vec<i32>,
+    /// Per row, [`DIGITS`] planes of `kp` bytes: `d₀`, `d₁` (u8), `d₂` (i8).
+    digits: Vec<u8>,
+    /// Per row: `s`.
+    scale: Vec<f64>,
+    /// Per row: `Σ_j d₂[j]`.
+    top_sum: Vec<i32>,
+}
+
+impl FixedX {
+    /// Packs `x[m, k]`, or `None` if a value is not finite or `k > MAX_K`.
+    pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        let x = &x[..m * k];
+        if k > MAX_K || x.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let kp = k.next_multiple_of(PAD);
+        let mut p = FixedX {
+            m,
+            k,
+            kp,
+            xq: vec![0; m * k],
+            digits: vec![0; m * DIGITS * kp],
+            scale: vec![0.0; m],
+            top_sum: vec![0; m],
+        };
+        for (i, row) in x.chunks_exact(k.max(1)).enumerate().take(m) {
+            let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+            if max == 0.0 {
+                continue; // s = 0, x_q = 0: the outputs are exactly 0.
+            }
+            let s = f64::from(max) / f64::from(QMAX);
+            let inv = f64::from(QMAX) / f64::from(max);
+            let xq = &mut p.xq[i * k..(i + 1) * k];
+            let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
+            let mut top_sum = 0;
+            for (j, &v) in row.iter().enumerate() {
+                let q = round_ties_even(f64::from(v) * inv).clamp(-f64::from(QMAX), f64::from(QMAX)) as i32;
+                xq[j] = q;
+                planes[j] = q as u8;
+                planes[kp + j] = (q >> 8) as u8;
+                let top = q >> 16; // in [-128, 127]
+                planes[2 * kp + j] = top as i8 as u8;
+                top_sum += top;
+            }
+            p.scale[i] = s;
+            p.top_sum[i] = top_sum;
+        }
+        Some(p)
+    }
+
+    /// Activation rows.
+    pub(crate) fn m(&self) -> usize {
+        self.m
+    }
+
+    /// Row length.
+    pub(crate) fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Padded row length of a digit plane (a multiple of [`PAD`]).
+    pub(crate) fn kp(&self) -> usize {
+        self.kp
+    }
+
+    /// Row `i`'s [`DIGITS`] digit planes, `DIGITS · kp` bytes.
+    pub(crate) fn planes(&self, i: usize) -> &[u8] {
+        &self.digits[i * DIGITS * self.kp..(i + 1) * DIGITS * self.kp]
+    }
+
+    /// `Σ q · x_q` from the per-digit sums `t[d] = Σ_j (digit d operand product)`
+    /// as the VNNI kernel forms them (see the module docs).
+    pub(crate) fn combine(&self, i: usize, t: [i32; DIGITS]) -> i64 {
+        i64::from(t[0]) + (i64::from(t[1]) << 8) + ((i64::from(t[2]) - 128 * i64::from(self.top_sum[i])) << 16)
+    }
+
+    /// The output value of row `i` for the integer dot `dot` and weight scale `ws`.
+    pub(crate) fn finish(&self, i: usize, dot: i64, ws: f32) -> f32 {
+        (dot as f64 * self.scale[i] * f64::from(ws)) as f32
+    }
+}
+
+/// `v` rounded to the nearest integer, ties to even, for `|v| <= 2⁵¹`
+/// (here `|v| <= QMAX · (1 + ε)`): adding and removing `1.5 · 2⁵²` leaves
+/// no fraction bits. `f64::round_ties_even` is a libm call on baseline
+/// x86-64 (no SSE4.1 `roundsd`), 1.3 % of decode samples.
+fn round_ties_even(v: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52
+    (v + MAGIC) - MAGIC
+}
+
+/// Scalar twin of the VNNI kernel: `out[i][r] = finish(Σ_j q[r][j] · x_q[i][j])`
+/// for per-channel int8 rows `w`, every activation row of `xp`.
+///
+/// # Panics
+/// If `w` is not per-channel int8, `out` has other than `xp.m()` rows, or
+/// the rows differ in length or ask for more weight rows than `w` holds.
+#[cfg(test)]
+pub(crate) fn gemv_i8(xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let Rows::I8(q, s) = w else { panic!("fixed-point GEMV: per-channel int8 weights only") };
+    let k = xp.k;
+    assert_eq!(out.len(), xp.m, "fixed-point GEMV: output rows");
+    for (i, o) in out.iter_mut().enumerate() {
+        let xq = &xp.xq[i * k..(i + 1) * k];
+        for (r, v) in o.iter_mut().enumerate() {
+            let dot: i64 = q[r * k..(r + 1) * k].iter().zip(xq).map(|(&a, &b)| i64::from(a) * i64::from(b)).sum();
+            *v = xp.finish(i, dot, s[r]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quant::format::{QMatrix, QuantScheme};
+    use crate::quant::kernels::{Kernel, KernelKind, available_kernels};
+
+    /// xorshift64*, uniform in [-1, 1).
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> f32 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            let u = self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40;
+            u as f32 / (1u64 << 23) as f32 - 1.0
+        }
+        fn vec(&mut self, n: usize) -> Vec<f32> {
+            (0..n).map(|_| self.next()).collect()
+        }
+    }
+
+    /// Activations with OPT-like outliers: a few channels 60× the rest,
+    /// one all-zero row, one row of a single nonzero value.
+    fn activations(rng: &mut Rng, m: usize, k: usize) -> Vec<f32> {
+        let mut x = rng.vec(m * k);
+        for (i, row) in x.chunks_exact_mut(k).enumerate() {
+            match i % 4 {
+                1 => row.iter_mut().step_by(7).for_each(|v| *v *= 60.0),
+                2 if i == 2 => row.fill(0.0),
+                3 => {
+                    row.fill(0.0);
+                    row[k / 2] = -3.5;
+                }
+                _ => {}
+            }
+        }
+        x
+    }
+
+    /// Every kernel that packs fixed-point activations gives the twin's
+    /// outputs bit for bit: tails (`k % 64`), 1..8 activation rows, weight
+    /// rows that do not fill a block, and the full int8 range (±127).
+    #[test]
+    fn vnni_kernel_is_bit_identical_to_twin() {
+        let kernels: Vec<Kernel> = available_kernels().into_iter().filter_map(Kernel::new).collect();
+        let scheme = QuantScheme::Int8 { group: 0 };
+        let mut rng = Rng(0x0f1c_ed24);
+        let mut cases = 0;
+        for k in [1usize, 17, 63, 64, 65, 130, 640, 2565] {
+            for n in [1usize, 2, 3, 9, 37] {
+                let w = rng.vec(n * k);
+                let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+                for m in 1..=8 {
+                    let x = activations(&mut rng, m, k);
+                    let xp = FixedX::pack(&x, m, k).expect("finite");
+                    let mut want = vec![vec![f32::NAN; n]; m];
+                    gemv_i8(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+                    for kernel in &kernels {
+                        let Some(xk) = kernel.pack_gemv_x(scheme, &x, m, k) else { continue };
+                        let mut got = vec![vec![f32::NAN; n]; m];
+                        kernel.gemv_fixed(
+                            &xk,
+                            q.rows(0, n),
+                            &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
+                        );
+                        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                            for r in 0..n {
+                                assert_eq!(
+                                    g[r].to_bits(),
+                                    w[r].to_bits(),
+                                    "{} m={m} n={n} k={k} [{i},{r}]: {} vs twin {}",
+                                    kernel.decode_name(scheme),
+                                    g[r],
+                                    w[r]
+                                );
+                            }
+                        }
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        let vnni = kernels.iter().any(|k| k.decode_name(scheme).contains("vnni"));
+        eprintln!("fixed-point GEMV: {cases} kernel cases (VNNI on this host: {vnni})");
+        if vnni {
+            assert!(cases > 0);
+        }
+    }
+
+    /// The twin against the exact f64 product of the int8 weights with the
+    /// f32 activations, within the bound of the module docs.
+    #[test]
+    fn twin_within_fixed_point_bound() {
+        let mut rng = Rng(0xb0_b5);
+        for (m, n, k) in [(1, 7, 100), (3, 5, 2560), (8, 3, 10240), (2, 4, 1)] {
+            let w = rng.vec(n * k);
+            let q = QMatrix::quantize(&w, n, k, QuantScheme::Int8 { group: 0 }).unwrap();
+            let Rows::I8(qv, s) = q.rows(0, n) else { unreachable!() };
+            let x = activations(&mut rng, m, k);
+            let xp = FixedX::pack(&x, m, k).unwrap();
+            let mut out = vec![vec![0.0f32; n]; m];
+            gemv_i8(&xp, q.rows(0, n), &mut out.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+            for i in 0..m {
+                let xi = &x[i * k..(i + 1) * k];
+                let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+                for r in 0..n {
+                    let qr = &qv[r * k..(r + 1) * k];
+                    let exact: f64 = qr.iter().zip(xi).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>() * s[r] as f64;
+                    let l1: f64 = qr.iter().map(|&a| (a as f64).abs()).sum::<f64>() * (s[r] as f64).abs();
+                    let tol = 0.5 * max / QMAX as f64 * l1 * (1.0 + 1e-9) + exact.abs() * 2f64.powi(-24) + 1e-30;
+                    let err = (out[i][r] as f64 - exact).abs();
+                    assert!(
+                        err <= tol,
+                        "m={m} n={n} k={k} [{i},{r}]: {} vs {exact} (err {err:e}, tol {tol:e})",
+                        out[i][r]
+                    );
+                }
+            }
+        }
+    }
+
+    /// Non-finite activations and over-long rows are not packed (the f32
+    /// kernel then propagates NaN / inf); all-zero rows give exact zeros.
+    #[test]
+    fn pack_refuses_non_finite_and_long_rows() {
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut x = vec![0.5f32; 2 * 70];
+            x[75] = bad;
+            assert!(FixedX::pack(&x, 2, 70).is_none(), "{bad}");
+        }
+        assert!(FixedX::pack(&vec![1.0f32; MAX_K + 1], 1, MAX_K + 1).is_none());
+        let p = FixedX::pack(&[0.0f32; 64], 1, 64).unwrap();
+        assert!(p.planes(0).iter().all(|&b| b == 0) && p.finish(0, p.combine(0, [0; DIGITS]), 3.0) == 0.0);
+        // A kernel without VNNI never packs; one with it packs int8 per-channel only.
+        for kind in available_kernels() {
+            let kernel = Kernel::new(kind).unwrap();
+            let x = [0.25f32; 64];
+            if kind == KernelKind::Scalar || kind == KernelKind::Avx2 {
+                assert!(kernel.pack_gemv_x(QuantScheme::Int8 { group: 0 }, &x, 1, 64).is_none());
+            }
+            assert!(kernel.pack_gemv_x(QuantScheme::Int8 { group: 64 }, &x, 1, 64).is_none());
+            assert!(kernel.pack_gemv_x(QuantScheme::F32, &x, 1, 64).is_none());
+        }
+    }
+}
