@@ -19,7 +19,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use avblip_tensor::ThreadPool;
-use avblip_tensor::quant::{Kernel, KernelKind, QMatrix, QuantScheme, matmul_q_with, selected_kernel};
+use avblip_tensor::quant::{GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, matmul_q_with, selected_kernel};
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
 
 /// Whether criterion's name filter can select `group`: a free argument that
@@ -67,7 +67,8 @@ fn bench_shape(
         };
         let mut seen = Vec::new();
         for &kernel in &kernels {
-            let name = kernel.name(scheme);
+            // The decode GEMV (m <= 8) and the prefill path can be different code.
+            let name = if m <= GEMV_MAX_M { kernel.decode_name(scheme) } else { kernel.name(scheme) };
             if seen.contains(&name) {
                 continue; // same code path as a kernel already run
             }

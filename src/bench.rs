@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use avblip_loader::Dtype;
 use avblip_model::OptModel;
 use avblip_model::generate::{GenerationConfig, Prefix, generate};
-use avblip_tensor::quant::{Kernel, KernelKind, QuantScheme, selected_kernel};
+use avblip_tensor::quant::{QuantScheme, selected_kernel};
 use clap::Args;
 use safetensors::tensor::TensorView;
 use serde_json::json;
@@ -273,13 +273,12 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let bytes = model.decode_weight_bytes() as f64;
     let scheme = model.scheme();
     // The kernels that ran: decode (m = 1 GEMV) and prefill can differ (the amx
-    // kernel's GEMV is the AVX-512 one).
+    // kernel's GEMV is the AVX-512 one; int8 decode on VNNI is fixed point).
     let (decode_kernel, prefill_kernel) = if scheme == QuantScheme::F32 {
         ("faer-f32".to_string(), "faer-f32".to_string())
     } else {
         let k = selected_kernel()?;
-        let gemv = if k.kind() == KernelKind::Amx { Kernel::new(KernelKind::Avx512).unwrap_or(k) } else { k };
-        (gemv.name(scheme).to_string(), k.name(scheme).to_string())
+        (k.decode_name(scheme).to_string(), k.name(scheme).to_string())
     };
     let kernel = if decode_kernel == prefill_kernel {
         decode_kernel.clone()

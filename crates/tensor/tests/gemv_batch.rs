@@ -4,7 +4,10 @@
 //! format. The AVX-512 kernel groups up to six activation rows per pass over
 //! the weights (and changes its weight-row blocking with the group size);
 //! this pins that grouping to be invisible in the results, so a beam's
-//! scores never depend on how many other beams are alive.
+//! scores never depend on how many other beams are alive. One exception by
+//! design: per-channel int8 on AVX-512 VNNI computes one or two rows in
+//! fixed point and more rows on the f32 GEMV (faster there), so for it rows
+//! of 3..8-row products are compared with the 8-row product instead.
 
 use avblip_tensor::quant::{GEMV_MAX_M, Kernel, QMatrix, QuantScheme, available_kernels, matmul_q_with};
 
@@ -20,6 +23,9 @@ fn values(seed: u64, len: usize) -> Vec<f32> {
         })
         .collect()
 }
+
+/// `MAX_M` of `kernels/fixed.rs`: the most rows the int8 VNNI path takes.
+const FIXED_MAX_M: usize = 2;
 
 #[test]
 fn rows_do_not_depend_on_the_batch() {
@@ -52,15 +58,28 @@ fn rows_do_not_depend_on_the_batch() {
                         y
                     })
                     .collect();
-                for m in 2..=GEMV_MAX_M {
+                let product = |m: usize| {
                     let mut y = vec![0.0; m * n];
                     matmul_q_with(kernel, &x[..m * k], &w, Some(&bias), &mut y, m);
-                    for (i, want) in single.iter().take(m).enumerate() {
-                        let got = &y[i * n..(i + 1) * n];
+                    y
+                };
+                // Int8 on VNNI runs m <= FIXED_MAX_M rows in fixed point and more
+                // rows (beams) on the f32 GEMV: there, rows are compared with the
+                // same rows of the largest batch instead of the row alone.
+                let fixed = kernel.decode_name(scheme).contains("fx24");
+                let full = product(GEMV_MAX_M);
+                for m in 2..=GEMV_MAX_M {
+                    let y = product(m);
+                    for i in 0..m {
+                        let (got, want, what) = if fixed && m > FIXED_MAX_M {
+                            (&y[i * n..(i + 1) * n], &full[i * n..(i + 1) * n], format!("m={GEMV_MAX_M}"))
+                        } else {
+                            (&y[i * n..(i + 1) * n], &single[i][..], "the row alone".to_string())
+                        };
                         assert!(
                             got.iter().zip(want).all(|(a, b)| a.to_bits() == b.to_bits()),
-                            "{} {scheme} n={n} k={k}: row {i} of m={m} differs from the row alone",
-                            kernel.name(scheme)
+                            "{} {scheme} n={n} k={k}: row {i} of m={m} differs from {what}",
+                            kernel.decode_name(scheme)
                         );
                     }
                     checked += 1;

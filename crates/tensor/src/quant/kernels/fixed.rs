@@ -40,6 +40,16 @@ pub(crate) const QMAX: i32 = (1 << 23) - 1;
 pub(crate) const DIGITS: usize = 3;
 /// Digit planes are padded with zeros to a multiple of this (one `zmm`).
 pub(crate) const PAD: usize = 64;
+/// Most activation rows a call runs in fixed point; [`Kernel::pack_gemv_x`]
+/// declines larger `m` (beams), which take the f32 GEMV. `vpdpbusd` issues on
+/// one port, so each activation row costs 3 uops per 64 weights, against the
+/// f32 kernel's 4 FMAs on two ports plus a widening shared by all rows:
+/// cheaper for 1–2 rows, dearer from about 4. Measured on OPT-2.7B int8,
+/// 5 beams, 2 threads, alternating 8 runs each: 3.65 vs 4.25 tok/s median
+/// with 5 rows in fixed point (2560×2560: 9.2–9.7 vs 11.6–11.7 GB/s).
+///
+/// [`Kernel::pack_gemv_x`]: super::Kernel::pack_gemv_x
+pub(crate) const MAX_M: usize = 2;
 /// Longest row the kernels accept: each digit's sum over `k` products
 /// (`|d · q| ≤ 255 · 128`) must fit an i32 (`32640 · 65536 < 2³¹`).
 pub(crate) const MAX_K: usize = 1 << 16;
@@ -221,7 +231,13 @@ mod tests {
                     let mut want = vec![vec![f32::NAN; n]; m];
                     gemv_i8(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
                     for kernel in &kernels {
-                        let Some(xk) = kernel.pack_gemv_x(scheme, &x, m, k) else { continue };
+                        if !kernel.decode_name(scheme).contains("vnni") {
+                            continue;
+                        }
+                        // The kernel itself takes any m (in passes of two rows); calls
+                        // only send m <= MAX_M (checked below).
+                        assert_eq!(kernel.pack_gemv_x(scheme, &x, m, k).is_some(), m <= MAX_M);
+                        let xk = FixedX::pack(&x, m, k).unwrap();
                         let mut got = vec![vec![f32::NAN; n]; m];
                         kernel.gemv_fixed(
                             &xk,
@@ -247,9 +263,7 @@ mod tests {
         }
         let vnni = kernels.iter().any(|k| k.decode_name(scheme).contains("vnni"));
         eprintln!("fixed-point GEMV: {cases} kernel cases (VNNI on this host: {vnni})");
-        if vnni {
-            assert!(cases > 0);
-        }
+        assert_eq!(cases > 0, vnni);
     }
 
     /// The twin against the exact f64 product of the int8 weights with the

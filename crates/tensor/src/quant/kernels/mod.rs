@@ -11,7 +11,8 @@
 //!   and every float scheme run the AVX-512 code, so `AVBLIP_KERNEL=avx512`
 //!   is exactly the kernel without the tiles.
 //! * On CPUs with AVX-512 VNNI, `avx512` and `amx` run the per-channel int8
-//!   decode GEMV on fixed-point activations (`Kernel::pack_gemv_x`,
+//!   decode GEMV of one or two rows (greedy decode; beams stay on the f32
+//!   GEMV, which is faster from about four rows) on fixed-point activations (`Kernel::pack_gemv_x`,
 //!   `Kernel::gemv_fixed`, see `fixed.rs`): bit-identical to its scalar twin
 //!   `fixed::gemv_i8`, and within `2⁻²⁴ · max|x| · Σ|w|` of the f32 product.
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
@@ -178,10 +179,10 @@ impl Kernel {
         NAMES[self.kind() as usize][dtype]
     }
 
-    /// Name of the code path that runs the decode GEMV (`m <= GEMV_MAX_M`)
-    /// of `scheme`: the VNNI fixed-point kernel for per-channel int8 where
-    /// the CPU has it (`x86_64-i8fx24-avx512vnni`), else the AVX-512 code
-    /// for `amx`, else [`Kernel::name`].
+    /// Name of the code path that runs the greedy decode GEMV (`m = 1`) of
+    /// `scheme`: the VNNI fixed-point kernel for per-channel int8 where the
+    /// CPU has it (`x86_64-i8fx24-avx512vnni`, `m <= 2`; beams run the f32
+    /// GEMV), else the AVX-512 code for `amx`, else [`Kernel::name`].
     pub fn decode_name(&self, scheme: QuantScheme) -> &'static str {
         match (self.inner, scheme) {
             #[cfg(target_arch = "x86_64")]
@@ -196,7 +197,8 @@ impl Kernel {
 
     /// Packs `x[m, k]` as fixed point for [`Kernel::gemv_fixed`] if this
     /// kernel runs the decode GEMV of `scheme` that way (per-channel int8
-    /// on AVX-512 VNNI, see `fixed.rs`); `None` means [`Kernel::gemv`].
+    /// on AVX-512 VNNI, `m <= fixed::MAX_M`, see `fixed.rs`); `None` means
+    /// [`Kernel::gemv`].
     pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::FixedX> {
         let vnni = match self.inner {
             #[cfg(target_arch = "x86_64")]
@@ -205,7 +207,11 @@ impl Kernel {
             Inner::Amx(isa) => isa.avx512().has_vnni(),
             _ => false,
         };
-        if vnni && scheme == (QuantScheme::Int8 { group: 0 }) { fixed::FixedX::pack(x, m, k) } else { None }
+        if vnni && scheme == (QuantScheme::Int8 { group: 0 }) && m <= fixed::MAX_M {
+            fixed::FixedX::pack(x, m, k)
+        } else {
+            None
+        }
     }
 
     /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every

@@ -830,11 +830,10 @@ unsafe fn vnni_step<const RR: usize, const MX: usize>(
     }
 }
 
-/// Activation rows per VNNI pass over a task's weights (beams: 5 = 3 + 2;
-/// the second pass reads the weights from L2). More rows per pass would
-/// leave one weight row per block, and the digit vectors, 3 bytes per
-/// activation per weight row, then stream from L2 faster than it serves.
-const VNNI_MX_MAX: usize = 3;
+/// Activation rows per VNNI pass over a task's weights (the caller sends
+/// at most `fixed::MAX_M`; more go in passes of this many, reading the
+/// task's weights again from L2).
+const VNNI_MX_MAX: usize = 2;
 
 /// Weight rows per VNNI block for `mx` activation rows: `3 · mx · rb`
 /// accumulators, `2 · rb` weight vectors and 3 digit vectors fit the 32
@@ -844,11 +843,7 @@ const VNNI_MX_MAX: usize = 3;
 /// 2560×2560 and 10240×2560: 19–23 vs 17–22 GB/s). Results do not depend on
 /// it (the sums are exact integers).
 const fn vnni_block_rows(mx: usize) -> usize {
-    match mx {
-        2 => 3,
-        3 => 2,
-        _ => 1,
-    }
+    if mx == 2 { 3 } else { 1 }
 }
 
 /// [`gemv_fixed`] for `MX` activation rows starting at row `i0` of `xp`.
@@ -876,10 +871,8 @@ unsafe fn gemv_fixed_mx<const MX: usize>(xp: &FixedX, i0: usize, q: &[i8], s: &[
             }
         };
     }
-    match vnni_block_rows(MX) {
-        3 => block!(3),
-        2 => block!(2),
-        _ => {}
+    if vnni_block_rows(MX) == 3 {
+        block!(3);
     }
     block!(1);
 }
@@ -916,8 +909,7 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
         }
         match mx {
             1 => group!(1),
-            2 => group!(2),
-            _ => group!(3),
+            _ => group!(2),
         }
         i += mx;
     }
