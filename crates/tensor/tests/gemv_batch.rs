@@ -5,9 +5,11 @@
 //! the weights (and changes its weight-row blocking with the group size);
 //! this pins that grouping to be invisible in the results, so a beam's
 //! scores never depend on how many other beams are alive. One exception by
-//! design: per-channel int8 on AVX-512 VNNI computes one or two rows in
-//! fixed point and more rows on the f32 GEMV (faster there), so for it rows
-//! of 3..8-row products are compared with the 8-row product instead.
+//! design: per-channel int8 on AVX-512 VNNI without AMX-INT8 computes one or
+//! two rows in fixed point and more rows on the f32 GEMV (faster there), so
+//! for it rows of 3..8-row products are compared with the 8-row product
+//! instead. With AMX-INT8 every m runs in fixed point (VNNI for one row,
+//! tiles for more: the same exact integers).
 
 use avblip_tensor::quant::{GEMV_MAX_M, Kernel, QMatrix, QuantScheme, available_kernels, matmul_q_with};
 
@@ -63,10 +65,12 @@ fn rows_do_not_depend_on_the_batch() {
                     matmul_q_with(kernel, &x[..m * k], &w, Some(&bias), &mut y, m);
                     y
                 };
-                // Int8 on VNNI runs m <= FIXED_MAX_M rows in fixed point and more
-                // rows (beams) on the f32 GEMV: there, rows are compared with the
-                // same rows of the largest batch instead of the row alone.
-                let fixed = kernel.decode_name(scheme).contains("fx24");
+                // Int8 on VNNI alone runs m <= FIXED_MAX_M rows in fixed point and
+                // more rows (beams) on the f32 GEMV: there, rows are compared with
+                // the same rows of the largest batch instead of the row alone.
+                // (With AMX-INT8 tiles every m <= 8 runs in fixed point.)
+                let name = kernel.decode_name(scheme);
+                let fixed = name.contains("fx24") && !name.contains("amx");
                 let full = product(GEMV_MAX_M);
                 for m in 2..=GEMV_MAX_M {
                     let y = product(m);

@@ -85,10 +85,12 @@ fn amx_tol(k: usize, p: f64) -> f64 {
 /// `QMAX` of `kernels/fixed.rs`: the fixed-point decode GEMV's activation steps.
 const FIXED_QMAX: f64 = ((1 << 23) - 1) as f64;
 
-/// Whether `kernel` runs the decode GEMV of `scheme` on fixed-point
-/// activations (per-channel int8 on AVX-512 VNNI), whose error bound is its own.
-fn name_fixed_point(kernel: Kernel, scheme: QuantScheme) -> bool {
-    kernel.decode_name(scheme).contains("fx24")
+/// Whether `kernel` runs the `m`-row decode GEMV of `scheme` on fixed-point
+/// activations (per-channel int8: AVX-512 VNNI for m <= 2, AMX-INT8 tiles up
+/// to `GEMV_MAX_M`; see `kernels/fixed.rs`), whose error bound is its own.
+fn name_fixed_point(kernel: Kernel, scheme: QuantScheme, m: usize) -> bool {
+    let name = kernel.decode_name(scheme);
+    m <= GEMV_MAX_M && (name.contains("fx24-amx") || (name.contains("fx24") && m <= 2))
 }
 
 #[test]
@@ -153,7 +155,7 @@ fn every_kernel_matches_scalar_twin() {
                             assert!(same, "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical");
                             continue;
                         }
-                        if name_fixed_point(kernel, scheme) {
+                        if name_fixed_point(kernel, scheme, m) {
                             // Activations rounded to 24-bit fixed point per row, exact
                             // integer sums (`kernels/fixed.rs`): within half a step of
                             // each activation, times Σ|w|, of the exact f64 product.

@@ -1,5 +1,6 @@
 //! Fixed-point activations for the per-channel int8 decode GEMV on VNNI
-//! (`vpdpbusd`), and its scalar twin.
+//! (`vpdpbusd`) and AMX-INT8 tiles (`tdpbsud`/`tdpbssd`), and its scalar
+//! twin.
 //!
 //! Widening every int8 weight to f32 (`vpmovsxbd` + `vcvtdq2ps`) before an
 //! FMA costs three vector uops per 16 weights, which caps the f32-activation
@@ -28,6 +29,10 @@
 //! swap and the weights are made unsigned by adding 128 (`xor 0x80`):
 //! `Σ q·d₂ = Σ (q + 128)·d₂ − 128 · Σ d₂`, with `Σ d₂` computed here once.
 //!
+//! The AMX kernel (`x86_64_amx::gemv_fixed`, beams) multiplies 16 weight
+//! rows by up to 16 activation rows per tile product and has a signed ×
+//! signed form for the top digit; its sums are the same integers.
+//!
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
 
@@ -50,6 +55,9 @@ pub(crate) const PAD: usize = 64;
 ///
 /// [`Kernel::pack_gemv_x`]: super::Kernel::pack_gemv_x
 pub(crate) const MAX_M: usize = 2;
+/// [`MAX_M`] with AMX-INT8 tiles (`x86_64_amx::gemv_fixed`), whose cost per
+/// weight does not grow with the rows (up to 16): every decode GEMV.
+pub(crate) const MAX_M_TILES: usize = 8;
 /// Longest row the kernels accept: each digit's sum over `k` products
 /// (`|d · q| ≤ 255 · 128`) must fit an i32 (`32640 · 65536 < 2³¹`).
 pub(crate) const MAX_K: usize = 1 << 16;
@@ -68,6 +76,8 @@ pub(crate) struct FixedX {
     scale: Vec<f64>,
     /// Per row: `Σ_j d₂[j]`.
     top_sum: Vec<i32>,
+    /// The digits as AMX B tiles ([`FixedX::with_tile_digits`]).
+    tiles: Option<[Vec<u8>; DIGITS]>,
 }
 
 impl FixedX {
@@ -86,6 +96,7 @@ impl FixedX {
             digits: vec![0; m * DIGITS * kp],
             scale: vec![0.0; m],
             top_sum: vec![0; m],
+            tiles: None,
         };
         for (i, row) in x.chunks_exact(k.max(1)).enumerate().take(m) {
             let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
@@ -110,6 +121,35 @@ impl FixedX {
             p.top_sum[i] = top_sum;
         }
         Some(p)
+    }
+
+    /// Adds the digits in AMX B-tile layout (`k % 64 == 0` only, else
+    /// unchanged): per digit `d`, for each 64-wide `k` step `c`, 16 tile rows
+    /// of `4m` bytes; row `t` holds, for activation row `i`, the digits of
+    /// `k = 64c + 4t .. 64c + 4t + 4` at bytes `4i..4i + 4`.
+    pub(crate) fn with_tile_digits(mut self) -> Self {
+        let (m, k, kp) = (self.m, self.k, self.kp);
+        if !k.is_multiple_of(64) {
+            return self;
+        }
+        let tiles = core::array::from_fn(|d| {
+            let mut b = vec![0u8; m * k];
+            for i in 0..m {
+                let plane = &self.planes(i)[d * kp..d * kp + k];
+                for (q, quad) in plane.chunks_exact(4).enumerate() {
+                    // quad q = 16c + t of row i → tile row 16c + t, column i.
+                    b[q * 4 * m + 4 * i..q * 4 * m + 4 * i + 4].copy_from_slice(quad);
+                }
+            }
+            b
+        });
+        self.tiles = Some(tiles);
+        self
+    }
+
+    /// The B tiles of [`FixedX::with_tile_digits`], if built.
+    pub(crate) fn tile_digits(&self) -> Option<&[Vec<u8>; DIGITS]> {
+        self.tiles.as_ref()
     }
 
     /// Activation rows.
@@ -222,7 +262,8 @@ mod tests {
         let mut rng = Rng(0x0f1c_ed24);
         let mut cases = 0;
         for k in [1usize, 17, 63, 64, 65, 130, 640, 2565] {
-            for n in [1usize, 2, 3, 9, 37] {
+            // 16-row tile groups and the rest (AMX), blocks of 3 (VNNI, two rows).
+            for n in [1usize, 2, 3, 9, 16, 37] {
                 let w = rng.vec(n * k);
                 let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
                 for m in 1..=8 {
@@ -231,13 +272,20 @@ mod tests {
                     let mut want = vec![vec![f32::NAN; n]; m];
                     gemv_i8(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
                     for kernel in &kernels {
-                        if !kernel.decode_name(scheme).contains("vnni") {
+                        let name = kernel.decode_name(scheme);
+                        if !name.contains("fx24") {
                             continue;
                         }
-                        // The kernel itself takes any m (in passes of two rows); calls
-                        // only send m <= MAX_M (checked below).
-                        assert_eq!(kernel.pack_gemv_x(scheme, &x, m, k).is_some(), m <= MAX_M);
-                        let xk = FixedX::pack(&x, m, k).unwrap();
+                        // The kernels take any m (VNNI in passes of two rows, tiles up
+                        // to 16); calls only send m <= MAX_M (VNNI) or MAX_M_TILES.
+                        let max_m = if name.contains("amx") { MAX_M_TILES } else { MAX_M };
+                        let packed = kernel.pack_gemv_x(scheme, &x, m, k);
+                        assert_eq!(packed.is_some(), m <= max_m, "{name} m={m}");
+                        assert_eq!(
+                            packed.as_ref().is_some_and(|p| p.tile_digits().is_some()),
+                            (2..=max_m).contains(&m) && name.contains("amx") && k % 64 == 0
+                        );
+                        let xk = packed.unwrap_or_else(|| FixedX::pack(&x, m, k).unwrap());
                         let mut got = vec![vec![f32::NAN; n]; m];
                         kernel.gemv_fixed(
                             &xk,
@@ -261,9 +309,9 @@ mod tests {
                 }
             }
         }
-        let vnni = kernels.iter().any(|k| k.decode_name(scheme).contains("vnni"));
-        eprintln!("fixed-point GEMV: {cases} kernel cases (VNNI on this host: {vnni})");
-        assert_eq!(cases > 0, vnni);
+        let fixed: Vec<_> = kernels.iter().map(|k| k.decode_name(scheme)).filter(|n| n.contains("fx24")).collect();
+        eprintln!("fixed-point GEMV: {cases} kernel cases ({fixed:?} on this host)");
+        assert_eq!(cases > 0, !fixed.is_empty());
     }
 
     /// The twin against the exact f64 product of the int8 weights with the

@@ -10,11 +10,13 @@
 //!   GEMM (`Kernel::pack_tile_x`, `Kernel::tile_gemm`); decode, dequant
 //!   and every float scheme run the AVX-512 code, so `AVBLIP_KERNEL=avx512`
 //!   is exactly the kernel without the tiles.
-//! * On CPUs with AVX-512 VNNI, `avx512` and `amx` run the per-channel int8
-//!   decode GEMV of one or two rows (greedy decode; beams stay on the f32
-//!   GEMV, which is faster from about four rows) on fixed-point activations (`Kernel::pack_gemv_x`,
-//!   `Kernel::gemv_fixed`, see `fixed.rs`): bit-identical to its scalar twin
-//!   `fixed::gemv_i8`, and within `2⁻²⁴ · max|x| · Σ|w|` of the f32 product.
+//! * Per-channel int8 decode runs on fixed-point activations
+//!   (`Kernel::pack_gemv_x`, `Kernel::gemv_fixed`, see `fixed.rs`): with
+//!   AVX-512 VNNI one or two rows (`avx512`; beams stay on the f32 GEMV,
+//!   faster from about four rows), with AMX-INT8 tiles every `m <= 8`
+//!   (`amx`: VNNI for one row, tiles for beams). Exact integer sums, so both
+//!   are bit-identical to the scalar twin `fixed::gemv_i8`, and within
+//!   `2⁻²⁴ · max|x| · Σ|w|` of the f32 product.
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
 //!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
 //!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
@@ -179,14 +181,17 @@ impl Kernel {
         NAMES[self.kind() as usize][dtype]
     }
 
-    /// Name of the code path that runs the greedy decode GEMV (`m = 1`) of
-    /// `scheme`: the VNNI fixed-point kernel for per-channel int8 where the
-    /// CPU has it (`x86_64-i8fx24-avx512vnni`, `m <= 2`; beams run the f32
-    /// GEMV), else the AVX-512 code for `amx`, else [`Kernel::name`].
+    /// Name of the code path that runs the decode GEMV (`m <= 8`) of
+    /// `scheme`: for per-channel int8 the fixed-point kernels,
+    /// `x86_64-i8fx24-amx` (AMX-INT8 tiles for beams, VNNI for one row) or
+    /// `x86_64-i8fx24-avx512vnni` (`m <= 2`; beams run the f32 GEMV); else
+    /// the AVX-512 code for `amx`, else [`Kernel::name`].
     pub fn decode_name(&self, scheme: QuantScheme) -> &'static str {
         match (self.inner, scheme) {
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx512(isa), QuantScheme::Int8 { group: 0 }) if isa.has_vnni() => "x86_64-i8fx24-avx512vnni",
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), QuantScheme::Int8 { group: 0 }) if isa.has_int8() => "x86_64-i8fx24-amx",
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), QuantScheme::Int8 { group: 0 }) if isa.avx512().has_vnni() => "x86_64-i8fx24-avx512vnni",
             #[cfg(target_arch = "x86_64")]
@@ -200,18 +205,22 @@ impl Kernel {
     /// on AVX-512 VNNI, `m <= fixed::MAX_M`, see `fixed.rs`); `None` means
     /// [`Kernel::gemv`].
     pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::FixedX> {
-        let vnni = match self.inner {
+        // (runs fixed point, how many rows at most, AMX tiles)
+        let (fixed, max_m, tiles) = match self.inner {
             #[cfg(target_arch = "x86_64")]
-            Inner::Avx512(isa) => isa.has_vnni(),
+            Inner::Avx512(isa) => (isa.has_vnni(), fixed::MAX_M, false),
             #[cfg(target_arch = "x86_64")]
-            Inner::Amx(isa) => isa.avx512().has_vnni(),
-            _ => false,
+            Inner::Amx(isa) if isa.has_int8() => (true, fixed::MAX_M_TILES, true),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(isa) => (isa.avx512().has_vnni(), fixed::MAX_M, false),
+            _ => (false, 0, false),
         };
-        if vnni && scheme == (QuantScheme::Int8 { group: 0 }) && m <= fixed::MAX_M {
-            fixed::FixedX::pack(x, m, k)
-        } else {
-            None
+        if !(fixed && scheme == (QuantScheme::Int8 { group: 0 }) && m <= max_m) {
+            return None;
         }
+        let xp = fixed::FixedX::pack(x, m, k)?;
+        // One row runs on VNNI even with tiles (see `x86_64_amx::gemv_fixed`).
+        Some(if tiles && m > 1 { xp.with_tile_digits() } else { xp })
     }
 
     /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every
@@ -224,6 +233,8 @@ impl Kernel {
         match self.inner {
             #[cfg(target_arch = "x86_64")]
             Inner::Avx512(isa) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Amx(isa) if isa.has_int8() => x86_64_amx::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
             Inner::Amx(isa) => x86_64_avx512::gemv_fixed(isa.avx512(), xp, w, out),
             _ => panic!("gemv_fixed: {} has no fixed-point GEMV", self.kind().name()),

@@ -74,6 +74,7 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
+use super::fixed::FixedX;
 use super::x86_64_avx512::Avx512Isa;
 use crate::quant::format::Rows;
 
@@ -83,6 +84,7 @@ use crate::quant::format::Rows;
 #[derive(Clone, Copy, Debug)]
 pub struct AmxIsa {
     avx512: Avx512Isa,
+    int8: bool,
 }
 
 impl AmxIsa {
@@ -90,7 +92,15 @@ impl AmxIsa {
     pub fn new() -> Option<Self> {
         let avx512 = Avx512Isa::new()?;
         let ok = is_x86_feature_detected!("avx512bf16") && amx_cpuid() && amx_permitted();
-        ok.then_some(AmxIsa { avx512 })
+        // CPUID.(7,0):EDX bit 25: AMX-INT8 (the fixed-point decode tiles).
+        let int8 = (__cpuid_count(7, 0).edx >> 25) & 1 == 1;
+        ok.then_some(AmxIsa { avx512, int8 })
+    }
+
+    /// Whether the int8 tile products (`tdpbsud`, `tdpbssd`) are available
+    /// for the fixed-point decode GEMV ([`gemv_fixed`]).
+    pub fn has_int8(self) -> bool {
+        self.int8 && self.avx512.has_vnni()
     }
 
     /// The AVX-512 kernels (decode, dequant) that go with this AMX kernel.
@@ -857,5 +867,165 @@ unsafe fn store_out(w: Rows<'_>, acc: &[Line], nps: usize, mbs: usize, out: &mut
                 unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr(), mask, y) };
             }
         }
+    }
+}
+
+/// `ldtilecfg` operand of [`gemv_fixed`] for `m` activation rows: tmm0..2
+/// the three digit accumulators C_d (16 weight rows × m i32), tmm3 the
+/// weights A (16 rows × 64 int8), tmm4..6 the digits B_d (16 rows of
+/// `4·m` bytes).
+fn fixed_config(m: usize) -> TileConfig {
+    let n = (4 * m) as u16;
+    TileConfig {
+        palette: 1,
+        start_row: 0,
+        _reserved: [0; 14],
+        colsb: [n, n, n, 64, n, n, n, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+        rows: [16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+    }
+}
+
+/// Weight rows per tile group of [`gemv_fixed`].
+const FIXED_TILE_ROWS: usize = 16;
+
+/// Fixed-point int8 decode GEMV on AMX-INT8 tiles (`fixed.rs`): for each
+/// group of 16 weight rows, `C_d += A · B_d` over `k / 64` steps, A the 16
+/// rows' 64 int8 weights loaded straight from the row-major matrix (stride
+/// `k`), B_d digit `d` of the `m` activation rows in VNNI layout (tile row
+/// `t` holds, for each activation row, the digits of `k = 4t..4t+4`);
+/// `tdpbsud` (signed weights × unsigned digits) for digits 0 and 1,
+/// `tdpbssd` for the signed top digit. The integer sums are the VNNI
+/// kernel's, so the outputs are bit-identical to it; one activation row
+/// (greedy decode), rows that do not fill a group, and `k % 64 != 0` go to
+/// that kernel. Each step prefetches 2 KB ahead in each of the 16 rows.
+///
+/// Measured (avblip bench, OPT-2.7B int8, 2 threads, alternating with the
+/// f32 GEMV of 090f3d8, 4 runs each): 5 beams 4.54 vs 4.10 tok/s median;
+/// greedy on tiles 5.52 vs 5.91 (so m = 1 stays on VNNI); without the
+/// prefetch 5 beams were no faster and greedy 4.80 vs 6.12.
+///
+/// # Panics
+/// If the tiles lack AMX-INT8, `w` is not per-channel int8, or the shapes
+/// do not match (as `x86_64_avx512::gemv_fixed`).
+pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    assert!(isa.has_int8(), "gemv_fixed: no AMX-INT8 / VNNI");
+    let Rows::I8(q, s) = w else { panic!("gemv_fixed: per-channel int8 weights only") };
+    let (m, k) = (out.len(), xp.k());
+    assert_eq!(m, xp.m(), "gemv_fixed: {m} output rows for {} activation rows", xp.m());
+    let n = out.first().map_or(0, |o| o.len());
+    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
+    super::check_rows(k, w, n);
+    let b = match xp.tile_digits() {
+        Some(b) if (2..=16).contains(&m) => b,
+        _ => return super::x86_64_avx512::gemv_fixed(isa.avx512, xp, w, out),
+    };
+    let groups = n / FIXED_TILE_ROWS;
+    let steps = k / 64;
+    let mut c = [0i32; 3 * FIXED_TILE_ROWS * 16];
+    if groups > 0 {
+        let cfg = fixed_config(m);
+        // SAFETY: `isa` proves AMX-TILE/INT8 and the OS permission; `cfg`
+        // is a valid palette-1 configuration (reserved bytes zero, every
+        // tile at most 16 rows × 64 bytes, A's 64 bytes = 4 · B's 16 rows).
+        unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly, preserves_flags)) };
+        let tiles = Tiles { _isa: isa };
+        let (sb, inc) = (4 * m, 64 * m);
+        for g in 0..groups {
+            let a = q[g * FIXED_TILE_ROWS * k..].as_ptr();
+            let (b0, b1, b2) = (b[0].as_ptr(), b[1].as_ptr(), b[2].as_ptr());
+            let cp = c.as_mut_ptr();
+            // SAFETY: tiles configured above on this thread. A reads 16 rows
+            // of 64 bytes at stride k from row 16g on, steps times (64·steps
+            // = k, check_rows gave n >= 16(g+1) rows); each B_d plane holds
+            // steps · 16 rows of 4m bytes (`tile_digits`); C is 3 · 16 · m
+            // i32 (<= the 768 of `c`). The asm touches only its operands,
+            // the flags and tmm0..tmm7, which compiled Rust code never uses.
+            unsafe {
+                asm!(
+                    "tilezero tmm0",
+                    "tilezero tmm1",
+                    "tilezero tmm2",
+                    "2:",
+                    "mov {p}, {a}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "prefetcht0 [{p} + 2048]",
+                    "add {p}, {sa}",
+                    "tileloadd tmm3, [{a} + {sa}]",
+                    "tileloadd tmm4, [{b0} + {sb}]",
+                    "tdpbsud tmm0, tmm3, tmm4",
+                    "tileloadd tmm5, [{b1} + {sb}]",
+                    "tdpbsud tmm1, tmm3, tmm5",
+                    "tileloadd tmm6, [{b2} + {sb}]",
+                    "tdpbssd tmm2, tmm3, tmm6",
+                    "add {a}, 64",
+                    "add {b0}, {inc}",
+                    "add {b1}, {inc}",
+                    "add {b2}, {inc}",
+                    "dec {n}",
+                    "jnz 2b",
+                    "tilestored [{c} + {sb}], tmm0",
+                    "add {c}, {inc}",
+                    "tilestored [{c} + {sb}], tmm1",
+                    "add {c}, {inc}",
+                    "tilestored [{c} + {sb}], tmm2",
+                    a = inout(reg) a => _,
+                    b0 = inout(reg) b0 => _,
+                    b1 = inout(reg) b1 => _,
+                    b2 = inout(reg) b2 => _,
+                    c = inout(reg) cp => _,
+                    n = inout(reg) steps => _,
+                    p = out(reg) _,
+                    sa = in(reg) k,
+                    sb = in(reg) sb,
+                    inc = in(reg) inc,
+                    options(nostack)
+                )
+            };
+            // C_d[r][i] at d · 16m + r · m + i.
+            for r in 0..FIXED_TILE_ROWS {
+                let row = g * FIXED_TILE_ROWS + r;
+                for (i, o) in out.iter_mut().enumerate() {
+                    let t = |d: usize| i64::from(c[d * 16 * m + r * m + i]);
+                    let dot = t(0) + (t(1) << 8) + (t(2) << 16);
+                    o[row] = xp.finish(i, dot, s[row]);
+                }
+            }
+        }
+        drop(tiles);
+    }
+    let r0 = groups * FIXED_TILE_ROWS;
+    if r0 < n {
+        let mut rest: Vec<&mut [f32]> = out.iter_mut().map(|o| &mut o[r0..]).collect();
+        let tail = Rows::I8(&q[r0 * k..n * k], &s[r0..n]);
+        super::x86_64_avx512::gemv_fixed(isa.avx512, xp, tail, &mut rest);
     }
 }
