@@ -8,8 +8,9 @@
 //! design: per-channel int8 on AVX-512 VNNI without AMX-INT8 computes one or
 //! two rows in fixed point and more rows on the f32 GEMV (faster there), so
 //! for it rows of 3..8-row products are compared with the 8-row product
-//! instead. With AMX-INT8 every m runs in fixed point (VNNI for one row,
-//! tiles for more: the same exact integers).
+//! instead; int4 with group 32 likewise (one row in fixed point). With
+//! AMX-INT8 every int8 m runs in fixed point (VNNI for one row, tiles for
+//! more: the same exact integers).
 
 use avblip_tensor::quant::{GEMV_MAX_M, Kernel, QMatrix, QuantScheme, available_kernels, matmul_q_with};
 
@@ -26,8 +27,10 @@ fn values(seed: u64, len: usize) -> Vec<f32> {
         .collect()
 }
 
-/// `MAX_M` of `kernels/fixed.rs`: the most rows the int8 VNNI path takes.
+/// `MAX_M` and `MAX_M_I4` of `kernels/fixed.rs`: the most rows the int8
+/// and int4 VNNI paths take.
 const FIXED_MAX_M: usize = 2;
+const FIXED_MAX_M_I4: usize = 1;
 
 #[test]
 fn rows_do_not_depend_on_the_batch() {
@@ -68,14 +71,16 @@ fn rows_do_not_depend_on_the_batch() {
                 // Int8 on VNNI alone runs m <= FIXED_MAX_M rows in fixed point and
                 // more rows (beams) on the f32 GEMV: there, rows are compared with
                 // the same rows of the largest batch instead of the row alone.
-                // (With AMX-INT8 tiles every m <= 8 runs in fixed point.)
+                // (With AMX-INT8 tiles every int8 m <= 8 runs in fixed point; int4
+                // with group 32 runs one row in fixed point.)
                 let name = kernel.decode_name(scheme);
+                let fixed_max_m = if name.contains("i4fx24") { FIXED_MAX_M_I4 } else { FIXED_MAX_M };
                 let fixed = name.contains("fx24") && !name.contains("amx");
                 let full = product(GEMV_MAX_M);
                 for m in 2..=GEMV_MAX_M {
                     let y = product(m);
                     for i in 0..m {
-                        let (got, want, what) = if fixed && m > FIXED_MAX_M {
+                        let (got, want, what) = if fixed && m > fixed_max_m {
                             (&y[i * n..(i + 1) * n], &full[i * n..(i + 1) * n], format!("m={GEMV_MAX_M}"))
                         } else {
                             (&y[i * n..(i + 1) * n], &single[i][..], "the row alone".to_string())

@@ -87,10 +87,12 @@ const FIXED_QMAX: f64 = ((1 << 23) - 1) as f64;
 
 /// Whether `kernel` runs the `m`-row decode GEMV of `scheme` on fixed-point
 /// activations (per-channel int8: AVX-512 VNNI for m <= 2, AMX-INT8 tiles up
-/// to `GEMV_MAX_M`; see `kernels/fixed.rs`), whose error bound is its own.
+/// to `GEMV_MAX_M`; int4 with group 32: VNNI for m = 1; see
+/// `kernels/fixed.rs`), whose error bound is its own.
 fn name_fixed_point(kernel: Kernel, scheme: QuantScheme, m: usize) -> bool {
     let name = kernel.decode_name(scheme);
-    m <= GEMV_MAX_M && (name.contains("fx24-amx") || (name.contains("fx24") && m <= 2))
+    let vnni_max_m = if name.contains("i4fx24") { 1 } else { 2 };
+    m <= GEMV_MAX_M && (name.contains("fx24-amx") || (name.contains("fx24") && m <= vnni_max_m))
 }
 
 #[test]

@@ -58,6 +58,11 @@ pub(crate) const MAX_M: usize = 2;
 /// [`MAX_M`] with AMX-INT8 tiles (`x86_64_amx::gemv_fixed`), whose cost per
 /// weight does not grow with the rows (up to 16): every decode GEMV.
 pub(crate) const MAX_M_TILES: usize = 8;
+/// [`MAX_M`] for int4 with group 32 (`x86_64_avx512::gemv_fixed_i4`): one
+/// row. Unpacking the nibbles is shared by all rows, but each row costs 6
+/// `vpdpbusd` and the block sums per 128 weights, more than the f32 kernel's
+/// 8 FMAs on two ports.
+pub(crate) const MAX_M_I4: usize = 1;
 /// Longest row the kernels accept: each digit's sum over `k` products
 /// (`|d · q| ≤ 255 · 128`) must fit an i32 (`32640 · 65536 < 2³¹`).
 pub(crate) const MAX_K: usize = 1 << 16;
@@ -193,6 +198,129 @@ fn round_ties_even(v: f64) -> f64 {
     (v + MAGIC) - MAGIC
 }
 
+/// Activations packed by `Kernel::pack_gemv_x`, per weight format.
+pub(crate) enum Packed {
+    /// Per-channel int8.
+    I8(FixedX),
+    /// Int4 with group 32.
+    I4(FixedI4),
+}
+
+/// Int4 weights (group size 32) in fixed point: the digits of [`FixedX`],
+/// laid out for the packed nibbles, for `x86_64_avx512::gemv_fixed_i4`.
+///
+/// The kernel reads 64 weight bytes (128 weights, four 32-weight blocks)
+/// per step and unpacks the low nibbles (the first 16 weights of each
+/// block) and the high nibbles (the last 16). So each digit plane holds,
+/// per step, the digits of those 64 "low" weights, then of the 64 "high"
+/// ones. The nibbles are `u = q + 8`: digits 0 and 1 (unsigned) are
+/// multiplied with `q` (`u − 8`, signed), the signed top digit with `u`
+/// itself, and `8 · Σ d₂` is subtracted per 32-bit lane (eight weights):
+/// the correction plane, 16 i32 per step. Each block's sum
+/// `D_b = Σ_{j in b} q_j · x_q[j]` is then exact (`|D_b| < 2³¹`); see
+/// [`gemv_i4g`] for how the blocks are scaled and added.
+pub(crate) struct FixedI4 {
+    x: FixedX,
+    /// Steps of 128 weights per row.
+    steps: usize,
+    /// Per row, [`DIGITS`] planes of `128 · steps` bytes.
+    planes: Vec<u8>,
+    /// Per row, `16 · steps` lane corrections `8 · Σ d₂`.
+    corr: Vec<i32>,
+}
+
+/// Position of weight `j` in an int4 digit plane (see [`FixedI4`]).
+fn i4_pos(j: usize) -> usize {
+    let (b, w) = (j / 32, j % 32);
+    let (s, jb) = (b / 4, b % 4);
+    s * 128 + (w / 16) * 64 + jb * 16 + w % 16
+}
+
+impl FixedI4 {
+    /// Packs `x[m, k]` (`k % 32 == 0`), or `None` as [`FixedX::pack`].
+    pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        if !k.is_multiple_of(32) {
+            return None;
+        }
+        let fx = FixedX::pack(x, m, k)?;
+        let steps = k.div_ceil(128);
+        let mut planes = vec![0u8; m * DIGITS * 128 * steps];
+        let mut corr = vec![0i32; m * 16 * steps];
+        for i in 0..m {
+            let xq = &fx.xq[i * k..(i + 1) * k];
+            let pl = &mut planes[i * DIGITS * 128 * steps..(i + 1) * DIGITS * 128 * steps];
+            let cr = &mut corr[i * 16 * steps..(i + 1) * 16 * steps];
+            for (j, &q) in xq.iter().enumerate() {
+                let pos = i4_pos(j);
+                pl[pos] = q as u8;
+                pl[128 * steps + pos] = (q >> 8) as u8;
+                pl[2 * 128 * steps + pos] = (q >> 16) as i8 as u8;
+                // Lane of the step: 4 consecutive bytes of the low or high half.
+                let lane = (pos % 64) / 4;
+                cr[(pos / 128) * 16 + lane] += 8 * (q >> 16);
+            }
+        }
+        Some(FixedI4 { x: fx, steps, planes, corr })
+    }
+
+    /// The fixed-point rows (scales, `x_q`).
+    pub(crate) fn x(&self) -> &FixedX {
+        &self.x
+    }
+
+    /// Steps of 128 weights.
+    pub(crate) fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Row `i`'s digit planes (`DIGITS · 128 · steps` bytes).
+    pub(crate) fn planes(&self, i: usize) -> &[u8] {
+        let n = DIGITS * 128 * self.steps;
+        &self.planes[i * n..(i + 1) * n]
+    }
+
+    /// Row `i`'s lane corrections (`16 · steps`).
+    pub(crate) fn corr(&self, i: usize) -> &[i32] {
+        &self.corr[i * 16 * self.steps..(i + 1) * 16 * self.steps]
+    }
+
+    /// Output of row `i` from the four partial sums of [`gemv_i4g`].
+    pub(crate) fn finish(&self, i: usize, acc: [f64; 4]) -> f32 {
+        (((acc[0] + acc[1]) + (acc[2] + acc[3])) * self.x.scale[i]) as f32
+    }
+}
+
+/// Scalar twin of the int4 (group 32) fixed-point kernel: per 32-weight
+/// block `b`, the exact `D_b = Σ q · x_q`; four f64 partial sums
+/// `acc[b % 4] = fma(D_b, s_b, acc[b % 4])` in block order; the output
+/// `((acc₀ + acc₁) + (acc₂ + acc₃)) · s` rounded to f32.
+///
+/// # Panics
+/// If `w` is not int4 with group 32, or as [`gemv_i8`].
+#[cfg(test)]
+pub(crate) fn gemv_i4g(xp: &FixedI4, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let Rows::I4G(q, s, 32) = w else { panic!("fixed-point GEMV: int4 with group 32 only") };
+    let k = xp.x.k;
+    assert_eq!(out.len(), xp.x.m, "fixed-point GEMV: output rows");
+    let nib = |row: &[u8], j: usize| {
+        let byte = row[(j / 32) * 16 + j % 16];
+        i64::from(if j % 32 < 16 { byte & 0xF } else { byte >> 4 }) - 8
+    };
+    for (i, o) in out.iter_mut().enumerate() {
+        let xq = &xp.x.xq[i * k..(i + 1) * k];
+        for (r, v) in o.iter_mut().enumerate() {
+            let row = &q[r * k / 2..(r + 1) * k / 2];
+            let mut acc = [0.0f64; 4];
+            for b in 0..k / 32 {
+                let d: i64 = (b * 32..(b + 1) * 32).map(|j| nib(row, j) * i64::from(xq[j])).sum();
+                let sb = f64::from(half::f16::from_bits(s[r * (k / 32) + b]).to_f32());
+                acc[b % 4] = (d as f64).mul_add(sb, acc[b % 4]);
+            }
+            *v = xp.finish(i, acc);
+        }
+    }
+}
+
 /// Scalar twin of the VNNI kernel: `out[i][r] = finish(Σ_j q[r][j] · x_q[i][j])`
 /// for per-channel int8 rows `w`, every activation row of `xp`.
 ///
@@ -282,10 +410,10 @@ mod tests {
                         let packed = kernel.pack_gemv_x(scheme, &x, m, k);
                         assert_eq!(packed.is_some(), m <= max_m, "{name} m={m}");
                         assert_eq!(
-                            packed.as_ref().is_some_and(|p| p.tile_digits().is_some()),
+                            matches!(&packed, Some(Packed::I8(p)) if p.tile_digits().is_some()),
                             (2..=max_m).contains(&m) && name.contains("amx") && k % 64 == 0
                         );
-                        let xk = packed.unwrap_or_else(|| FixedX::pack(&x, m, k).unwrap());
+                        let xk = packed.unwrap_or_else(|| Packed::I8(FixedX::pack(&x, m, k).unwrap()));
                         let mut got = vec![vec![f32::NAN; n]; m];
                         kernel.gemv_fixed(
                             &xk,
@@ -344,6 +472,72 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The int4 (group 32) fixed-point kernel gives its twin's outputs bit
+    /// for bit (k with partial 128-weight steps), and the twin stays within
+    /// the fixed-point bound of the exact product (plus f64 rounding).
+    #[test]
+    fn int4_kernel_is_bit_identical_to_twin() {
+        let kernels: Vec<Kernel> = available_kernels().into_iter().filter_map(Kernel::new).collect();
+        let scheme = QuantScheme::Int4 { group: 32 };
+        let mut rng = Rng(0x1417);
+        let mut cases = 0;
+        for k in [32usize, 64, 96, 128, 160, 2560, 2592] {
+            for n in [1usize, 3, 17] {
+                let w = rng.vec(n * k);
+                let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+                let wf = q.to_f32();
+                for m in 1..=3 {
+                    let x = activations(&mut rng, m, k);
+                    let xp = FixedI4::pack(&x, m, k).unwrap();
+                    let mut want = vec![vec![f32::NAN; n]; m];
+                    gemv_i4g(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+                    for i in 0..m {
+                        let xi = &x[i * k..(i + 1) * k];
+                        let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+                        for r in 0..n {
+                            let wr = &wf[r * k..(r + 1) * k];
+                            let exact: f64 = wr.iter().zip(xi).map(|(&a, &b)| a as f64 * b as f64).sum();
+                            let l1: f64 = wr.iter().map(|&a| (a as f64).abs()).sum();
+                            let p: f64 = wr.iter().zip(xi).map(|(&a, &b)| (a as f64 * b as f64).abs()).sum();
+                            let tol = 0.5 * max / QMAX as f64 * l1 * (1.0 + 1e-6) + p * 2f64.powi(-23) + 1e-30;
+                            let err = (want[i][r] as f64 - exact).abs();
+                            assert!(err <= tol, "twin m={m} n={n} k={k} [{i},{r}]: err {err:e} > {tol:e}");
+                        }
+                    }
+                    for kernel in &kernels {
+                        let name = kernel.decode_name(scheme);
+                        if !name.contains("fx24") {
+                            continue;
+                        }
+                        assert_eq!(kernel.pack_gemv_x(scheme, &x, m, k).is_some(), m <= MAX_M_I4, "{name} m={m}");
+                        let mut got = vec![vec![f32::NAN; n]; m];
+                        let xk = Packed::I4(FixedI4::pack(&x, m, k).unwrap());
+                        kernel.gemv_fixed(
+                            &xk,
+                            q.rows(0, n),
+                            &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
+                        );
+                        for i in 0..m {
+                            for r in 0..n {
+                                assert_eq!(
+                                    got[i][r].to_bits(),
+                                    want[i][r].to_bits(),
+                                    "{name} m={m} n={n} k={k} [{i},{r}]: {} vs twin {}",
+                                    got[i][r],
+                                    want[i][r]
+                                );
+                            }
+                        }
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        let fixed = kernels.iter().any(|k| k.decode_name(scheme).contains("fx24"));
+        eprintln!("int4 fixed-point GEMV: {cases} kernel cases");
+        assert_eq!(cases > 0, fixed);
     }
 
     /// Non-finite activations and over-long rows are not packed (the f32

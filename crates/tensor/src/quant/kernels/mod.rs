@@ -16,7 +16,8 @@
 //!   faster from about four rows), with AMX-INT8 tiles every `m <= 8`
 //!   (`amx`: VNNI for one row, tiles for beams). Exact integer sums, so both
 //!   are bit-identical to the scalar twin `fixed::gemv_i8`, and within
-//!   `2⁻²⁴ · max|x| · Σ|w|` of the f32 product.
+//!   `2⁻²⁴ · max|x| · Σ|w|` of the f32 product. Int4 with group 32 runs
+//!   one row that way on VNNI (`fixed::gemv_i4g` is its twin).
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
 //!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
 //!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
@@ -195,6 +196,10 @@ impl Kernel {
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), QuantScheme::Int8 { group: 0 }) if isa.avx512().has_vnni() => "x86_64-i8fx24-avx512vnni",
             #[cfg(target_arch = "x86_64")]
+            (Inner::Avx512(isa), QuantScheme::Int4 { group: 32 }) if isa.has_vnni() => "x86_64-i4fx24-avx512vnni",
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), QuantScheme::Int4 { group: 32 }) if isa.avx512().has_vnni() => "x86_64-i4fx24-avx512vnni",
+            #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), _) => Kernel { inner: Inner::Avx512(isa.avx512()) }.name(scheme),
             _ => self.name(scheme),
         }
@@ -204,23 +209,29 @@ impl Kernel {
     /// kernel runs the decode GEMV of `scheme` that way (per-channel int8
     /// on AVX-512 VNNI, `m <= fixed::MAX_M`, see `fixed.rs`); `None` means
     /// [`Kernel::gemv`].
-    pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::FixedX> {
-        // (runs fixed point, how many rows at most, AMX tiles)
-        let (fixed, max_m, tiles) = match self.inner {
+    pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::Packed> {
+        // (VNNI, AMX-INT8 tiles)
+        let (vnni, tiles) = match self.inner {
             #[cfg(target_arch = "x86_64")]
-            Inner::Avx512(isa) => (isa.has_vnni(), fixed::MAX_M, false),
+            Inner::Avx512(isa) => (isa.has_vnni(), false),
             #[cfg(target_arch = "x86_64")]
-            Inner::Amx(isa) if isa.has_int8() => (true, fixed::MAX_M_TILES, true),
-            #[cfg(target_arch = "x86_64")]
-            Inner::Amx(isa) => (isa.avx512().has_vnni(), fixed::MAX_M, false),
-            _ => (false, 0, false),
+            Inner::Amx(isa) => (isa.avx512().has_vnni(), isa.has_int8()),
+            _ => (false, false),
         };
-        if !(fixed && scheme == (QuantScheme::Int8 { group: 0 }) && m <= max_m) {
+        if !vnni {
             return None;
         }
-        let xp = fixed::FixedX::pack(x, m, k)?;
-        // One row runs on VNNI even with tiles (see `x86_64_amx::gemv_fixed`).
-        Some(if tiles && m > 1 { xp.with_tile_digits() } else { xp })
+        match scheme {
+            QuantScheme::Int8 { group: 0 } if m <= if tiles { fixed::MAX_M_TILES } else { fixed::MAX_M } => {
+                let xp = fixed::FixedX::pack(x, m, k)?;
+                // One row runs on VNNI even with tiles (see `x86_64_amx::gemv_fixed`).
+                Some(fixed::Packed::I8(if tiles && m > 1 { xp.with_tile_digits() } else { xp }))
+            }
+            QuantScheme::Int4 { group: 32 } if m <= fixed::MAX_M_I4 => {
+                fixed::FixedI4::pack(x, m, k).map(fixed::Packed::I4)
+            }
+            _ => None,
+        }
     }
 
     /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every
@@ -229,14 +240,19 @@ impl Kernel {
     /// # Panics
     /// If `xp` did not come from [`Kernel::pack_gemv_x`] of this kernel, or
     /// as [`Kernel::gemv`].
-    pub(crate) fn gemv_fixed(&self, xp: &fixed::FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
-        match self.inner {
+    pub(crate) fn gemv_fixed(&self, xp: &fixed::Packed, w: Rows<'_>, out: &mut [&mut [f32]]) {
+        match (self.inner, xp) {
             #[cfg(target_arch = "x86_64")]
-            Inner::Avx512(isa) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
+            (Inner::Avx512(isa), fixed::Packed::I8(xp)) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
-            Inner::Amx(isa) if isa.has_int8() => x86_64_amx::gemv_fixed(isa, xp, w, out),
+            (Inner::Amx(isa), fixed::Packed::I8(xp)) if isa.has_int8() => x86_64_amx::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
-            Inner::Amx(isa) => x86_64_avx512::gemv_fixed(isa.avx512(), xp, w, out),
+            (Inner::Amx(isa), fixed::Packed::I8(xp)) => x86_64_avx512::gemv_fixed(isa.avx512(), xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Avx512(isa), fixed::Packed::I4(xp)) => x86_64_avx512::gemv_fixed_i4(isa, xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), fixed::Packed::I4(xp)) => x86_64_avx512::gemv_fixed_i4(isa.avx512(), xp, w, out),
+            #[allow(unreachable_patterns)]
             _ => panic!("gemv_fixed: {} has no fixed-point GEMV", self.kind().name()),
         }
     }

@@ -37,7 +37,7 @@ use std::cell::RefCell;
 
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
-use super::fixed::{DIGITS, FixedX};
+use super::fixed::{DIGITS, FixedI4, FixedX};
 use crate::quant::format::Rows;
 
 /// Proof that the CPU supports AVX-512 F/BW/VL, AVX2, FMA and F16C, and
@@ -912,5 +912,113 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
             _ => group!(2),
         }
         i += mx;
+    }
+}
+
+/// One int4 (group 32) weight row against one fixed-point activation row
+/// (`fixed::FixedI4`): the four f64 partial sums of `fixed::gemv_i4g`.
+///
+/// # Safety
+/// `w..w+k/2` and the 4 f16 scales per step at `s..s+k/32` readable; the
+/// planes (`DIGITS · 128 · steps` bytes) and corrections (`16 · steps`)
+/// of `xp`'s row; `k % 32 == 0`; AVX-512 F/BW/VL and VNNI present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_row_i4g_vnni(
+    planes: *const u8,
+    corr: *const i32,
+    steps: usize,
+    k: usize,
+    w: *const u8,
+    s: *const u16,
+) -> [f64; 4] {
+    let low = _mm512_set1_epi8(0x0F);
+    let eight = _mm512_set1_epi8(8);
+    let gather = _mm512_setr_epi32(0, 4, 8, 12, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
+    let plane = 128 * steps;
+    let (bytes, blocks) = (k / 2, k / 32);
+    let ahead = w.wrapping_add(VNNI_PF_BYTES);
+    let mut acc = _mm256_setzero_pd();
+    for st in 0..steps {
+        let (o, nb) = (st * 64, (blocks - 4 * st).min(4));
+        // SAFETY: bytes o..o+64 of the row, or only those below k/2 (mask).
+        let b = unsafe {
+            if o + 64 <= bytes {
+                _mm512_loadu_si512(w.add(o).cast())
+            } else {
+                _mm512_maskz_loadu_epi8(u64::MAX >> (64 - (bytes - o)), w.add(o).cast())
+            }
+        };
+        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(o).cast());
+        let ulo = _mm512_and_si512(b, low);
+        let uhi = _mm512_and_si512(_mm512_srli_epi16::<4>(b), low);
+        let (qlo, qhi) = (_mm512_sub_epi8(ulo, eight), _mm512_sub_epi8(uhi, eight));
+        // SAFETY: step st's 128 bytes of each plane and 16 corrections exist.
+        let (d0l, d0h, d1l, d1h, d2l, d2h, cr) = unsafe {
+            let p = planes.add(st * 128);
+            (
+                _mm512_loadu_si512(p.cast()),
+                _mm512_loadu_si512(p.add(64).cast()),
+                _mm512_loadu_si512(p.add(plane).cast()),
+                _mm512_loadu_si512(p.add(plane + 64).cast()),
+                _mm512_loadu_si512(p.add(2 * plane).cast()),
+                _mm512_loadu_si512(p.add(2 * plane + 64).cast()),
+                _mm512_loadu_si512(corr.add(st * 16).cast()),
+            )
+        };
+        let z = _mm512_setzero_si512();
+        let a0 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d0l, qlo), d0h, qhi);
+        let a1 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d1l, qlo), d1h, qhi);
+        let a2 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, ulo, d2l), uhi, d2h);
+        // Per lane Σ q · x_q over its 8 weights (exact, |.| < 2²⁹).
+        let c = _mm512_add_epi32(
+            _mm512_add_epi32(a0, _mm512_slli_epi32::<8>(a1)),
+            _mm512_slli_epi32::<16>(_mm512_sub_epi32(a2, cr)),
+        );
+        // Block sums: the 4 lanes of each 128-bit lane (one 32-weight block).
+        let t = _mm512_add_epi32(c, _mm512_shuffle_epi32::<0b10_11_00_01>(c));
+        let t = _mm512_add_epi32(t, _mm512_shuffle_epi32::<0b01_00_11_10>(t));
+        let d = _mm256_cvtepi32_pd(_mm512_castsi512_si128(_mm512_permutexvar_epi32(gather, t)));
+        // SAFETY: the nb <= 4 scales of this step's blocks (masked load).
+        let sc = unsafe { _mm_maskz_loadu_epi16((1u8 << nb) - 1, s.add(4 * st).cast()) };
+        acc = _mm256_fmadd_pd(d, _mm256_cvtps_pd(_mm_cvtph_ps(sc)), acc);
+    }
+    let mut out = [0.0f64; 4];
+    // SAFETY: 4 f64 of stack.
+    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), acc) };
+    out
+}
+
+/// `out[i][r] = W[r] · x_i` for int4 rows with group 32 and the
+/// fixed-point activations `xp`, bit-identical to `fixed::gemv_i4g`.
+///
+/// # Panics
+/// If the CPU lacks VNNI, `w` is not int4 with group 32, or the shapes do
+/// not match (as [`gemv`]).
+pub(super) fn gemv_fixed_i4(isa: Avx512Isa, xp: &FixedI4, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    assert!(isa.vnni, "gemv_fixed_i4: the CPU has no AVX-512 VNNI");
+    let Rows::I4G(q, s, 32) = w else { panic!("gemv_fixed_i4: int4 with group 32 only") };
+    let (m, k) = (out.len(), xp.x().k());
+    assert_eq!(m, xp.x().m(), "gemv_fixed_i4: {m} output rows for {} activation rows", xp.x().m());
+    let n = out.first().map_or(0, |o| o.len());
+    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed_i4: output rows differ in length");
+    super::check_rows(k, w, n);
+    for (i, o) in out.iter_mut().enumerate() {
+        let (planes, corr) = (xp.planes(i), xp.corr(i));
+        for (r, v) in o.iter_mut().enumerate() {
+            // SAFETY: `check_rows` gave row r its k/2 bytes and k/32 scales;
+            // planes and corrections are row i's (FixedI4); VNNI checked.
+            let acc = unsafe {
+                dot_row_i4g_vnni(
+                    planes.as_ptr(),
+                    corr.as_ptr(),
+                    xp.steps(),
+                    k,
+                    q.as_ptr().add(r * k / 2),
+                    s.as_ptr().add(r * (k / 32)),
+                )
+            };
+            *v = xp.finish(i, acc);
+        }
     }
 }
