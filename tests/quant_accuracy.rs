@@ -30,8 +30,10 @@ fn quantize(model: &Path, to: &str) -> PathBuf {
     out
 }
 
-/// All-position logits for every fixture prompt.
-fn logits(model: &OptModel, prompts: &[Vec<u32>]) -> Vec<Vec<f32>> {
+/// All-position logits for every fixture prompt, from the prefill path (all
+/// positions in one forward) or, with `decode`, the decode path (one position
+/// per forward on a growing cache: the GEMV kernels).
+fn logits(model: &OptModel, prompts: &[Vec<u32>], decode: bool) -> Vec<Vec<f32>> {
     let pool = ThreadPool::new(2).unwrap();
     pool.install(|| {
         prompts
@@ -39,23 +41,10 @@ fn logits(model: &OptModel, prompts: &[Vec<u32>]) -> Vec<Vec<f32>> {
             .map(|ids| {
                 let p = Prefix::from_ids(model, ids).unwrap();
                 let mut cache = model.new_cache(1, ids.len());
-                model.forward(&p.embeds, 1, ids.len(), &mut cache, true, None).unwrap()
-            })
-            .collect()
-    })
-}
-
-/// The same logits from the decode path: one position per forward (m = 1,
-/// the GEMV kernels) on a growing cache.
-fn decode_logits(model: &OptModel, prompts: &[Vec<u32>]) -> Vec<Vec<f32>> {
-    let pool = ThreadPool::new(2).unwrap();
-    pool.install(|| {
-        prompts
-            .iter()
-            .map(|ids| {
-                let p = Prefix::from_ids(model, ids).unwrap();
+                if !decode {
+                    return model.forward(&p.embeds, 1, ids.len(), &mut cache, true, None).unwrap();
+                }
                 let d = p.embeds.len() / ids.len();
-                let mut cache = model.new_cache(1, ids.len());
                 p.embeds.chunks_exact(d).flat_map(|e| model.forward(e, 1, 1, &mut cache, true, None).unwrap()).collect()
             })
             .collect()
@@ -82,13 +71,13 @@ fn each_format_stays_close_to_f32() {
         let prompts: Vec<Vec<u32>> =
             (0..g.usizes("prompts.count")[0]).map(|i| g.ids(&format!("p{i}.input_ids"))).collect();
         let (base, _) = OptModel::from_dir(&dir).unwrap();
-        let want = logits(&base, &prompts);
+        let want = logits(&base, &prompts, false);
         let v = base.vocab_size();
         for (fmt, min_agree, max_rel) in formats {
             let qdir = quantize(&dir, fmt);
             let (q, _) = OptModel::from_dir(&qdir).unwrap();
             assert_eq!(q.scheme().name(), fmt, "{name}: fc1 should be stored as {fmt}");
-            for (path, got) in [("prefill", logits(&q, &prompts)), ("decode", decode_logits(&q, &prompts))] {
+            for (path, got) in [("prefill", logits(&q, &prompts, false)), ("decode", logits(&q, &prompts, true))] {
                 let (mut agree, mut total, mut max_d, mut max_abs) = (0, 0, 0.0f32, 0.0f32);
                 for (a, b) in got.iter().zip(&want) {
                     assert_eq!(a.len(), b.len(), "{name} {fmt} {path}: logits");
