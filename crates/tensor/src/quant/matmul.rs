@@ -87,7 +87,7 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     }
     let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
     if m <= GEMV_MAX_M {
-        let rows = gemv_task_rows(w);
+        let rows = gemv_task_rows(w, m);
         let xp = kernel.pack_gemv_x(w.scheme(), x, m, k);
         out_mat.par_col_chunks_mut(rows).enumerate().for_each(|(c, o)| {
             let (r0, nr) = (c * rows, o.ncols());
@@ -132,13 +132,19 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     }
 }
 
-/// Output channels per decode task: a function of the shape only.
-fn gemv_task_rows(w: &QMatrix<'_>) -> usize {
+/// Output channels per decode task for `m` activation rows: a function of
+/// the shape only. A multiple of 16 from two rows on (the AMX fixed-point
+/// kernel's row group: rows left over in a task run on VNNI at several times
+/// the cost per row; 5 beams +8 %), else of 4 (one row: the smaller tasks
+/// balance two cores better, 16 measured 6 % slower). No kernel's results
+/// depend on it.
+fn gemv_task_rows(w: &QMatrix<'_>, m: usize) -> usize {
     let n = w.n();
     let row_bytes = (w.weight_bytes() / n.max(1)).max(1);
     let by_bytes = GEMV_TASK_BYTES / row_bytes;
     let by_count = n.div_ceil(GEMV_MIN_TASKS);
-    by_bytes.min(by_count).next_multiple_of(4).max(4)
+    let unit = if m > 1 { 16 } else { 4 };
+    by_bytes.min(by_count).next_multiple_of(unit).max(unit)
 }
 
 fn add_bias(o: &mut [f32], bias: Option<&[f32]>, r0: usize) {
