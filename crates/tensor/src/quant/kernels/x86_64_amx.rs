@@ -897,12 +897,16 @@ const FIXED_TILE_ROWS: usize = 16;
 /// `tdpbssd` for the signed top digit. The integer sums are the VNNI
 /// kernel's, so the outputs are bit-identical to it; one activation row
 /// (greedy decode), rows that do not fill a group, and `k % 64 != 0` go to
-/// that kernel. Each step prefetches 2 KB ahead in each of the 16 rows.
+/// that kernel. Each step prefetches 256 bytes (4 steps) ahead in each of
+/// the 16 rows into L1: the A load is where the loop waits (44 % of its
+/// samples).
 ///
-/// Measured (avblip bench, OPT-2.7B int8, 2 threads, alternating with the
-/// f32 GEMV of 090f3d8, 4 runs each): 5 beams 4.54 vs 4.10 tok/s median;
-/// greedy on tiles 5.52 vs 5.91 (so m = 1 stays on VNNI); without the
-/// prefetch 5 beams were no faster and greedy 4.80 vs 6.12.
+/// Measured (avblip bench, OPT-2.7B int8, 2 threads, alternating runs,
+/// medians): with 2 KB of prefetch against the f32 GEMV of 090f3d8, 5 beams
+/// 4.54 vs 4.10 tok/s and greedy on tiles 5.52 vs 5.91 (so m = 1 stays on
+/// VNNI; with no prefetch greedy on tiles was 4.80 vs 6.12); 256 bytes
+/// against 2 KB, 5 beams 6.04 vs 5.38 (1 KB and 512 B in between; into L2
+/// instead of L1, and one group ahead, were no faster).
 ///
 /// # Panics
 /// If the tiles lack AMX-INT8, `w` is not per-channel int8, or the shapes
@@ -948,7 +952,7 @@ pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut 
                     "2:",
                     "mov {p}, {a}",
                     ".rept 16",
-                    "prefetcht0 [{p} + 2048]",
+                    "prefetcht0 [{p} + 256]",
                     "add {p}, {sa}",
                     ".endr",
                     "tileloadd tmm3, [{a} + {sa}]",
