@@ -919,8 +919,9 @@ pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut 
     let n = out.first().map_or(0, |o| o.len());
     assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
     super::check_rows(k, w, n);
+    // The asm loop runs `k / 64 >= 1` steps (`dec; jnz`): k = 0 never reaches it.
     let b = match xp.tile_digits() {
-        Some(b) if (2..=16).contains(&m) => b,
+        Some(b) if (2..=16).contains(&m) && k >= 64 => b,
         _ => return super::x86_64_avx512::gemv_fixed(isa.avx512, xp, w, out),
     };
     let groups = n / FIXED_TILE_ROWS;
