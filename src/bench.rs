@@ -85,20 +85,19 @@ fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<Accura
             .map(|p| (0..ACCURACY_LEN).map(|i| 100 + ((p * ACCURACY_LEN + i) as u32 * 7919) % 40000).collect())
             .collect(),
     };
-    let logits = |m: &OptModel, ids: &[u32]| -> Result<Vec<f32>> {
-        let prefix = Prefix::from_ids(m, ids)?;
-        let mut cache = m.new_cache(1, ids.len());
-        Ok(m.forward(&prefix.embeds, 1, ids.len(), &mut cache, true, None)?)
-    };
-    let decode_logits = |m: &OptModel, ids: &[u32]| -> Result<Vec<f32>> {
+    // All-position logits from the prefill path (one forward) or, with `decode`, the decode path
+    // (one position per forward on a growing cache: the GEMV kernels).
+    let logits = |m: &OptModel, ids: &[u32], decode: bool| -> Result<Vec<f32>> {
         if ids.is_empty() {
             return Ok(Vec::new());
         }
         let prefix = Prefix::from_ids(m, ids)?;
-        let d = prefix.embeds.len() / ids.len();
         let mut cache = m.new_cache(1, ids.len());
+        if !decode {
+            return Ok(m.forward(&prefix.embeds, 1, ids.len(), &mut cache, true, None)?);
+        }
         let mut out = Vec::with_capacity(ids.len() * v);
-        for e in prefix.embeds.chunks_exact(d) {
+        for e in prefix.embeds.chunks_exact(prefix.embeds.len() / ids.len()) {
             out.extend(m.forward(e, 1, 1, &mut cache, true, None)?);
         }
         Ok(out)
@@ -117,9 +116,9 @@ fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<Accura
     };
     let (mut total, mut pre, mut dec) = (0usize, (0usize, 0.0f64), (0usize, 0.0f64));
     for ids in &prompts {
-        let want = logits(reference, ids)?;
+        let want = logits(reference, ids, false)?;
         total += want.len() / v;
-        for (acc, got) in [(&mut pre, logits(model, ids)?), (&mut dec, decode_logits(model, ids)?)] {
+        for (acc, got) in [(&mut pre, logits(model, ids, false)?), (&mut dec, logits(model, ids, true)?)] {
             let (a, w) = compare(&got, &want);
             *acc = (acc.0 + a, acc.1.max(w));
         }

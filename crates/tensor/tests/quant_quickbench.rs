@@ -13,6 +13,23 @@ use std::time::Instant;
 use avblip_tensor::quant::{Kernel, QMatrix, QuantScheme, available_kernels, matmul_q_with};
 use rayon::prelude::*;
 
+/// The formats the GEMV quickbenches run (`QB_SCHEMES=int8,int4-g32` picks some).
+const SCHEMES: [QuantScheme; 7] = [
+    QuantScheme::F32,
+    QuantScheme::F16,
+    QuantScheme::BF16,
+    QuantScheme::Int8 { group: 0 },
+    QuantScheme::Int8 { group: 128 },
+    QuantScheme::Int4 { group: 32 },
+    QuantScheme::Int4 { group: 128 },
+];
+
+/// Whether `QB_SCHEMES` (comma-separated names, e.g. `int8,int4-g32`) selects
+/// `scheme`; all of [`SCHEMES`] without it.
+fn wanted(scheme: QuantScheme) -> bool {
+    std::env::var("QB_SCHEMES").map_or(true, |f| f.split(',').any(|f| f == scheme.name()))
+}
+
 fn best_secs(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
     (0..reps)
@@ -83,27 +100,13 @@ fn quickbench_gemv() {
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let triad = triad_gbs(&two, 1 << 26);
     println!("STREAM triad, 2 threads: {triad:.1} GB/s");
-    let schemes = [
-        QuantScheme::F32,
-        QuantScheme::F16,
-        QuantScheme::BF16,
-        QuantScheme::Int8 { group: 0 },
-        QuantScheme::Int8 { group: 128 },
-        QuantScheme::Int4 { group: 32 },
-        QuantScheme::Int4 { group: 128 },
-    ];
     let small = (256, 2560); // ≤ 2.6 MB: L2/L3 resident
     let big = (10240, 2560); // fc1: 26–105 MB: DRAM
     let (ws, wb) = (random(small.0 * small.1), random(big.0 * big.1));
     let x = random(big.1);
     for kind in available_kernels() {
         let kernel = Kernel::new(kind).unwrap();
-        for scheme in schemes {
-            if let Ok(f) = std::env::var("QB_SCHEMES")
-                && !f.split(',').any(|f| f == scheme.name())
-            {
-                continue;
-            }
+        for scheme in SCHEMES.into_iter().filter(|&s| wanted(s)) {
             let run = |pool: &rayon::ThreadPool, w: &[f32], (n, k): (usize, usize), reps| {
                 let q = QMatrix::quantize(w, n, k, scheme).unwrap();
                 let mut out = vec![0.0f32; n];
@@ -219,21 +222,7 @@ fn quickbench_dram() {
         let w = random(n * k);
         let m: usize = std::env::var("QB_M").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
         let x = random(m * k);
-        for scheme in [
-            QuantScheme::F32,
-            QuantScheme::F16,
-            QuantScheme::BF16,
-            QuantScheme::Int8 { group: 0 },
-            QuantScheme::Int8 { group: 128 },
-            QuantScheme::Int4 { group: 32 },
-            QuantScheme::Int4 { group: 128 },
-        ] {
-            // `QB_SCHEMES=int8,int4-g32` restricts the run to those schemes.
-            if let Ok(f) = std::env::var("QB_SCHEMES")
-                && !f.split(',').any(|f| f == scheme.name())
-            {
-                continue;
-            }
+        for scheme in SCHEMES.into_iter().filter(|&s| wanted(s)) {
             let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
             let (d, s) = (q.data_bytes(), q.scale_bytes());
             let per = (d.len() + s.len()).next_multiple_of(64);

@@ -88,17 +88,37 @@ pub(crate) struct FixedX {
 impl FixedX {
     /// Packs `x[m, k]`, or `None` if a value is not finite or `k > MAX_K`.
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        let mut p = Self::quantize(x, m, k)?;
+        let kp = p.kp;
+        p.digits = vec![0; m * DIGITS * kp];
+        for i in 0..m {
+            let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
+            let mut top_sum = 0;
+            for (j, &q) in p.xq[i * k..(i + 1) * k].iter().enumerate() {
+                planes[j] = q as u8;
+                planes[kp + j] = (q >> 8) as u8;
+                let top = q >> 16; // in [-128, 127]
+                planes[2 * kp + j] = top as i8 as u8;
+                top_sum += top;
+            }
+            p.top_sum[i] = top_sum;
+        }
+        Some(p)
+    }
+
+    /// `x_q` and `s` of every row, without the int8 digit planes (the int4
+    /// packing lays its own out), or `None` as [`FixedX::pack`].
+    fn quantize(x: &[f32], m: usize, k: usize) -> Option<Self> {
         let x = &x[..m * k];
         if k > MAX_K || x.iter().any(|v| !v.is_finite()) {
             return None;
         }
-        let kp = k.next_multiple_of(PAD);
         let mut p = FixedX {
             m,
             k,
-            kp,
+            kp: k.next_multiple_of(PAD),
             xq: vec![0; m * k],
-            digits: vec![0; m * DIGITS * kp],
+            digits: Vec::new(),
             scale: vec![0.0; m],
             top_sum: vec![0; m],
             tiles: None,
@@ -108,22 +128,11 @@ impl FixedX {
             if max == 0.0 {
                 continue; // s = 0, x_q = 0: the outputs are exactly 0.
             }
-            let s = f64::from(max) / f64::from(QMAX);
             let inv = f64::from(QMAX) / f64::from(max);
-            let xq = &mut p.xq[i * k..(i + 1) * k];
-            let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
-            let mut top_sum = 0;
-            for (j, &v) in row.iter().enumerate() {
-                let q = round_ties_even(f64::from(v) * inv).clamp(-f64::from(QMAX), f64::from(QMAX)) as i32;
-                xq[j] = q;
-                planes[j] = q as u8;
-                planes[kp + j] = (q >> 8) as u8;
-                let top = q >> 16; // in [-128, 127]
-                planes[2 * kp + j] = top as i8 as u8;
-                top_sum += top;
+            for (q, &v) in p.xq[i * k..(i + 1) * k].iter_mut().zip(row) {
+                *q = round_ties_even(f64::from(v) * inv).clamp(-f64::from(QMAX), f64::from(QMAX)) as i32;
             }
-            p.scale[i] = s;
-            p.top_sum[i] = top_sum;
+            p.scale[i] = f64::from(max) / f64::from(QMAX);
         }
         Some(p)
     }
@@ -242,7 +251,7 @@ impl FixedI4 {
         if !k.is_multiple_of(32) {
             return None;
         }
-        let fx = FixedX::pack(x, m, k)?;
+        let fx = FixedX::quantize(x, m, k)?;
         let steps = k.div_ceil(128);
         let mut planes = vec![0u8; m * DIGITS * 128 * steps];
         let mut corr = vec![0i32; m * 16 * steps];
@@ -380,6 +389,17 @@ mod tests {
         x
     }
 
+    /// Asserts `got[i][r]` and `want[i][r]` have the same bits everywhere.
+    fn assert_same_bits(got: &[Vec<f32>], want: &[Vec<f32>], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: rows");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert_eq!(g.len(), w.len(), "{what}: row {i} length");
+            for (r, (a, b)) in g.iter().zip(w).enumerate() {
+                assert_eq!(a.to_bits(), b.to_bits(), "{what} [{i},{r}]: {a} vs twin {b}");
+            }
+        }
+    }
+
     /// Every kernel that packs fixed-point activations gives the twin's
     /// outputs bit for bit: tails (`k % 64`), 1..8 activation rows, weight
     /// rows that do not fill a block, and the full int8 range (±127).
@@ -420,18 +440,7 @@ mod tests {
                             q.rows(0, n),
                             &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
                         );
-                        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                            for r in 0..n {
-                                assert_eq!(
-                                    g[r].to_bits(),
-                                    w[r].to_bits(),
-                                    "{} m={m} n={n} k={k} [{i},{r}]: {} vs twin {}",
-                                    kernel.decode_name(scheme),
-                                    g[r],
-                                    w[r]
-                                );
-                            }
-                        }
+                        assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
                     }
                 }
@@ -519,17 +528,7 @@ mod tests {
                             q.rows(0, n),
                             &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
                         );
-                        for i in 0..m {
-                            for r in 0..n {
-                                assert_eq!(
-                                    got[i][r].to_bits(),
-                                    want[i][r].to_bits(),
-                                    "{name} m={m} n={n} k={k} [{i},{r}]: {} vs twin {}",
-                                    got[i][r],
-                                    want[i][r]
-                                );
-                            }
-                        }
+                        assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
                     }
                 }
