@@ -18,7 +18,10 @@
 //! and of group-scaled `w` to `2⁻¹⁸`, the dropped `w_lo · x_lo` term, and
 //! f32 accumulation of up to `3k` products). Tested against an f64
 //! reference ([`amx_prefill_matches_f64_reference`]); skipped with a
-//! notice when the host has no AMX.
+//! notice when the host has no AMX. Per-channel int8 with AMX-INT8 instead
+//! runs the prefill on 24-bit fixed-point activations
+//! (`kernels/x86_64_amx_int8.rs`, `k % 64 == 0`), checked against the
+//! fixed-point bound of the decode GEMV ([`fixed_tol`]).
 
 use avblip_tensor::quant::{
     GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, TILE_PANEL, available_kernels, matmul_q_with,
@@ -89,10 +92,20 @@ const FIXED_QMAX: f64 = ((1 << 23) - 1) as f64;
 /// activations (per-channel int8: AVX-512 VNNI for m <= 2, AMX-INT8 tiles up
 /// to `GEMV_MAX_M`; int4 with group 32: VNNI for m = 1; see
 /// `kernels/fixed.rs`), whose error bound is its own.
-fn name_fixed_point(kernel: Kernel, scheme: QuantScheme, m: usize) -> bool {
+fn name_fixed_point(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
+    if m > GEMV_MAX_M {
+        // The AMX-INT8 prefill (`x86_64-i8fx24-amx`) takes k % 64 == 0; other k run on the bf16 tiles.
+        return kernel.name(scheme).contains("fx24") && k > 0 && k.is_multiple_of(64);
+    }
     let name = kernel.decode_name(scheme);
     let vnni_max_m = if name.contains("i4fx24") { 1 } else { 2 };
-    m <= GEMV_MAX_M && (name.contains("fx24-amx") || (name.contains("fx24") && m <= vnni_max_m))
+    name.contains("fx24-amx") || (name.contains("fx24") && m <= vnni_max_m)
+}
+
+/// The fixed-point error bound: half an activation step (`max|x_i| / QMAX`)
+/// times `Σ_j |w_j|`, plus a few f32 roundings of `P = Σ_j |w_j x_j|`.
+fn fixed_tol(max_x: f64, l1_w: f64, p: f64) -> f64 {
+    0.5 * max_x / FIXED_QMAX * l1_w * (1.0 + 1e-6) + 4.0 * f32::EPSILON as f64 * p + 1e-30
 }
 
 #[test]
@@ -135,6 +148,30 @@ fn every_kernel_matches_scalar_twin() {
                         let mut got = vec![f32::NAN; m * n];
                         matmul_q_with(kernel, &x, &q, bias, &mut got, m);
                         let name = kernel.name(scheme);
+                        if name_fixed_point(kernel, scheme, m, k) {
+                            // Activations rounded to 24-bit fixed point per row, exact
+                            // integer sums (`kernels/fixed.rs`): within half a step of
+                            // each activation, times Σ|w|, of the exact f64 product.
+                            for i in 0..m {
+                                let max = x[i * k..(i + 1) * k].iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+                                for r in 0..n {
+                                    let exact: f64 =
+                                        (0..k).map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64).sum::<f64>()
+                                            + bias.map_or(0.0, |b| b[r] as f64);
+                                    let l1: f64 = (0..k).map(|j| (wf[r * k + j] as f64).abs()).sum();
+                                    let p = abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64);
+                                    let tol = fixed_tol(max, l1, p);
+                                    let a = got[i * n + r] as f64;
+                                    assert!(
+                                        (a - exact).abs() <= tol,
+                                        "{} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs exact {exact} (tol {tol:e})",
+                                        if m > GEMV_MAX_M { name } else { kernel.decode_name(scheme) }
+                                    );
+                                }
+                            }
+                            cases += 1;
+                            continue;
+                        }
                         if m > GEMV_MAX_M && tile_prefill(kind, scheme) {
                             for i in 0..m {
                                 for r in 0..n {
@@ -155,31 +192,6 @@ fn every_kernel_matches_scalar_twin() {
                         if m > GEMV_MAX_M {
                             let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
                             assert!(same, "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical");
-                            continue;
-                        }
-                        if name_fixed_point(kernel, scheme, m) {
-                            // Activations rounded to 24-bit fixed point per row, exact
-                            // integer sums (`kernels/fixed.rs`): within half a step of
-                            // each activation, times Σ|w|, of the exact f64 product.
-                            for i in 0..m {
-                                let max = x[i * k..(i + 1) * k].iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
-                                for r in 0..n {
-                                    let exact: f64 =
-                                        (0..k).map(|j| wf[r * k + j] as f64 * x[i * k + j] as f64).sum::<f64>()
-                                            + bias.map_or(0.0, |b| b[r] as f64);
-                                    let l1: f64 = (0..k).map(|j| (wf[r * k + j] as f64).abs()).sum();
-                                    let p = abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64);
-                                    let tol =
-                                        0.5 * max / FIXED_QMAX * l1 * (1.0 + 1e-6) + 4.0 * f32::EPSILON as f64 * p;
-                                    let a = got[i * n + r] as f64;
-                                    assert!(
-                                        (a - exact).abs() <= tol + 1e-30,
-                                        "{} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs exact {exact} (tol {tol:e})",
-                                        kernel.decode_name(scheme)
-                                    );
-                                }
-                            }
-                            cases += 1;
                             continue;
                         }
                         for i in 0..m {
@@ -337,8 +349,8 @@ const INT_SCHEMES: [QuantScheme; 9] = [
     QuantScheme::Int4 { group: 256 },
 ];
 
-/// Runs the AMX prefill at one shape against an f64 reference; returns the
-/// largest `|error| / P`.
+/// Runs the AMX prefill at one shape against an f64 reference (bf16 tiles:
+/// [`amx_tol`]; fixed point: [`fixed_tol`]); returns the largest `|error| / P`.
 fn check_amx_shape(kernel: Kernel, scheme: QuantScheme, (m, n, k): (usize, usize, usize), rng: &mut Rng) -> f64 {
     let w = rng.vec(n * k);
     let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
@@ -353,6 +365,8 @@ fn check_amx_shape(kernel: Kernel, scheme: QuantScheme, (m, n, k): (usize, usize
     let mut got = vec![f32::NAN; m * n];
     matmul_q_with(kernel, &x, &q, bias, &mut got, m);
     let name = kernel.name(scheme);
+    // Per-channel int8 with AMX-INT8 runs in fixed point (its own, tighter bound).
+    let fixed = name_fixed_point(kernel, scheme, m, k);
     let mut worst = 0.0f64;
     for i in 0..m {
         let xi = &x[i * k..(i + 1) * k];
@@ -362,7 +376,12 @@ fn check_amx_shape(kernel: Kernel, scheme: QuantScheme, (m, n, k): (usize, usize
             let exact: f64 = wr.iter().zip(xi).map(|(&w, &x)| w as f64 * x as f64).sum::<f64>() + b;
             let p: f64 = wr.iter().zip(xi).map(|(&w, &x)| (w as f64 * x as f64).abs()).sum::<f64>() + b.abs();
             let err = (got[i * n + r] as f64 - exact).abs();
-            let tol = amx_tol(k, p);
+            let tol = if fixed {
+                let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+                fixed_tol(max, wr.iter().map(|&w| (w as f64).abs()).sum(), p)
+            } else {
+                amx_tol(k, p)
+            };
             assert!(
                 err <= tol,
                 "{name} {scheme} m={m} n={n} k={k} [{i},{r}]: {} vs exact {exact} (err {err:e}, tol {tol:e})",

@@ -9,9 +9,11 @@
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
 //! * **Prefill on tiles** (the `amx` kernel, int8 / int4 weights): the
-//!   activations are packed once per call (bf16 hi + lo halves), and each
-//!   task runs the AMX tile GEMM on a panel of [`TILE_PANEL`] weight rows
-//!   (see `kernels/x86_64_amx.rs` for the blocking and the error bound).
+//!   activations are packed once per call (bf16 hi + lo halves, or for
+//!   per-channel int8 with AMX-INT8 the 24-bit fixed-point digits of the
+//!   decode GEMV), and each task runs the AMX tile GEMM on a panel of
+//!   [`TILE_PANEL`] weight rows (see `kernels/x86_64_amx.rs` and
+//!   `kernels/x86_64_amx_int8.rs` for the blocking and the error bounds).
 //!
 //! # Determinism
 //! Work is cut into column blocks whose size is a function of the shape

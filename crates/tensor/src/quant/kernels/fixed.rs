@@ -29,9 +29,10 @@
 //! swap and the weights are made unsigned by adding 128 (`xor 0x80`):
 //! `Σ q·d₂ = Σ (q + 128)·d₂ − 128 · Σ d₂`, with `Σ d₂` computed here once.
 //!
-//! The AMX kernel (`x86_64_amx::gemv_fixed`, beams) multiplies 16 weight
-//! rows by up to 16 activation rows per tile product and has a signed ×
-//! signed form for the top digit; its sums are the same integers.
+//! The AMX kernels (`x86_64_amx_int8::gemv_fixed` for beams,
+//! `x86_64_amx_int8::gemm_fixed` for prefill) multiply 16 weight rows by up
+//! to 16 activation rows per tile product and have a signed × signed form
+//! for the top digit; their sums are the same integers.
 //!
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
@@ -55,7 +56,7 @@ pub(crate) const PAD: usize = 64;
 ///
 /// [`Kernel::pack_gemv_x`]: super::Kernel::pack_gemv_x
 pub(crate) const MAX_M: usize = 2;
-/// [`MAX_M`] with AMX-INT8 tiles (`x86_64_amx::gemv_fixed`), whose cost per
+/// [`MAX_M`] with AMX-INT8 tiles (`x86_64_amx_int8::gemv_fixed`), whose cost per
 /// weight does not grow with the rows (up to 16): every decode GEMV.
 pub(crate) const MAX_M_TILES: usize = 8;
 /// [`MAX_M`] for int4 with group 32 (`x86_64_avx512::gemv_fixed_i4`): one
@@ -354,6 +355,8 @@ pub(crate) fn gemv_i8(xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
 mod tests {
     use super::*;
     use crate::quant::format::{QMatrix, QuantScheme};
+    #[cfg(target_arch = "x86_64")]
+    use crate::quant::kernels::TileX;
     use crate::quant::kernels::{Kernel, KernelKind, available_kernels};
 
     /// xorshift64*, uniform in [-1, 1).
@@ -449,6 +452,56 @@ mod tests {
         let fixed: Vec<_> = kernels.iter().map(|k| k.decode_name(scheme)).filter(|n| n.contains("fx24")).collect();
         eprintln!("fixed-point GEMV: {cases} kernel cases ({fixed:?} on this host)");
         assert_eq!(cases > 0, !fixed.is_empty());
+    }
+
+    /// The AMX-INT8 prefill GEMM gives the twin's outputs bit for bit: one
+    /// and several 16-row activation chunks (partial last ones), weight rows
+    /// that do not fill a group, `k` of one step, of one and of several
+    /// chunks of steps with an odd last chunk. Rows with NaN, and `k % 64 != 0`,
+    /// are left to the bf16 tiles.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn prefill_tiles_bit_identical_to_twin() {
+        let scheme = QuantScheme::Int8 { group: 0 };
+        let kernels: Vec<Kernel> = available_kernels()
+            .into_iter()
+            .filter_map(Kernel::new)
+            .filter(|k| k.name(scheme).contains("fx24"))
+            .collect();
+        let mut rng = Rng(0x9ef1_1100);
+        let mut cases = 0;
+        for k in [64usize, 128, 576, 1088, 2560] {
+            for n in [1usize, 15, 16, 17, 40] {
+                let w = rng.vec(n * k);
+                let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+                for m in [9usize, 16, 17, 33, 64] {
+                    let x = activations(&mut rng, m, k);
+                    let xp = FixedX::pack(&x, m, k).expect("finite");
+                    let mut want = vec![vec![f32::NAN; n]; m];
+                    gemv_i8(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+                    for kernel in &kernels {
+                        let xt = kernel.pack_tile_x(scheme, &x, m, k).expect("tiles");
+                        assert!(matches!(xt, TileX::Fixed(_)), "m={m} k={k}: not packed as fixed point");
+                        let mut got = vec![vec![f32::NAN; n]; m];
+                        kernel.tile_gemm(
+                            &xt,
+                            q.rows(0, n),
+                            &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
+                        );
+                        assert_same_bits(&got, &want, &format!("{} prefill m={m} n={n} k={k}", kernel.name(scheme)));
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        for kernel in &kernels {
+            let mut x = rng.vec(9 * 128);
+            assert!(matches!(kernel.pack_tile_x(scheme, &x[..9 * 96], 9, 96), Some(TileX::Amx(_))), "k % 64 != 0");
+            x[5 * 128 + 3] = f32::NAN;
+            assert!(matches!(kernel.pack_tile_x(scheme, &x, 9, 128), Some(TileX::Amx(_))), "NaN");
+        }
+        eprintln!("fixed-point prefill: {cases} kernel cases");
+        assert_eq!(cases > 0, !kernels.is_empty());
     }
 
     /// The twin against the exact f64 product of the int8 weights with the

@@ -9,7 +9,9 @@
 //! * `amx` is `avx512` plus AMX-BF16 tiles for the int8 / int4 prefill
 //!   GEMM (`Kernel::pack_tile_x`, `Kernel::tile_gemm`); decode, dequant
 //!   and every float scheme run the AVX-512 code, so `AVBLIP_KERNEL=avx512`
-//!   is exactly the kernel without the tiles.
+//!   is exactly the kernel without the tiles. With AMX-INT8, per-channel
+//!   int8 prefill runs on fixed-point activations instead of bf16
+//!   (`x86_64_amx_int8.rs`), the same integers as the decode GEMV.
 //! * Per-channel int8 decode runs on fixed-point activations
 //!   (`Kernel::pack_gemv_x`, `Kernel::gemv_fixed`, see `fixed.rs`): with
 //!   AVX-512 VNNI one or two rows (`avx512`; beams stay on the f32 GEMV,
@@ -37,6 +39,8 @@ pub(crate) mod fixed;
 pub(crate) mod scalar;
 #[cfg(target_arch = "x86_64")]
 mod x86_64_amx;
+#[cfg(target_arch = "x86_64")]
+mod x86_64_amx_int8;
 #[cfg(target_arch = "x86_64")]
 mod x86_64_avx2;
 #[cfg(target_arch = "x86_64")]
@@ -101,6 +105,9 @@ enum Inner {
 pub(crate) enum TileX {
     #[cfg(target_arch = "x86_64")]
     Amx(x86_64_amx::PackedX),
+    /// Per-channel int8 with AMX-INT8: 24-bit fixed-point digit tiles.
+    #[cfg(target_arch = "x86_64")]
+    Fixed(x86_64_amx_int8::FixedTiles),
 }
 
 impl Kernel {
@@ -145,9 +152,18 @@ impl Kernel {
 
     /// rten-style `{arch}-{dtypes}-{variant}` name of the code path that
     /// runs `scheme`, e.g. `x86_64-i8f32-avx512` or `generic-f16f32-scalar`.
-    /// For `amx` this is the prefill path (`x86_64-i8bf16-amx`); its decode
-    /// and float schemes run the `avx512` code.
+    /// For `amx` this is the prefill path: `x86_64-i8fx24-amx` for
+    /// per-channel int8 with AMX-INT8 (fixed-point digit tiles; rows of
+    /// `k % 64 != 0` or with NaN / inf take the bf16 tiles), else
+    /// `x86_64-i8bf16-amx` / `x86_64-i4bf16-amx`; its float schemes run the
+    /// `avx512` code, its decode [`Kernel::decode_name`].
     pub fn name(&self, scheme: QuantScheme) -> &'static str {
+        #[cfg(target_arch = "x86_64")]
+        if let (Inner::Amx(isa), QuantScheme::Int8 { group: 0 }) = (self.inner, scheme)
+            && isa.has_int8()
+        {
+            return "x86_64-i8fx24-amx";
+        }
         const NAMES: [[&str; 5]; 4] = [
             [
                 "generic-f32-scalar",
@@ -224,7 +240,7 @@ impl Kernel {
         match scheme {
             QuantScheme::Int8 { group: 0 } if m <= if tiles { fixed::MAX_M_TILES } else { fixed::MAX_M } => {
                 let xp = fixed::FixedX::pack(x, m, k)?;
-                // One row runs on VNNI even with tiles (see `x86_64_amx::gemv_fixed`).
+                // One row runs on VNNI even with tiles (see `x86_64_amx_int8::gemv_fixed`).
                 Some(fixed::Packed::I8(if tiles && m > 1 { xp.with_tile_digits() } else { xp }))
             }
             QuantScheme::Int4 { group: 32 } if m <= fixed::MAX_M_I4 => {
@@ -245,7 +261,7 @@ impl Kernel {
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx512(isa), fixed::Packed::I8(xp)) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
-            (Inner::Amx(isa), fixed::Packed::I8(xp)) if isa.has_int8() => x86_64_amx::gemv_fixed(isa, xp, w, out),
+            (Inner::Amx(isa), fixed::Packed::I8(xp)) if isa.has_int8() => x86_64_amx_int8::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), fixed::Packed::I8(xp)) => x86_64_avx512::gemv_fixed(isa.avx512(), xp, w, out),
             #[cfg(target_arch = "x86_64")]
@@ -303,7 +319,11 @@ impl Kernel {
         match (self.inner, scheme) {
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), QuantScheme::Int8 { .. } | QuantScheme::Int4 { .. }) => {
-                Some(TileX::Amx(x86_64_amx::pack_x(isa, x, m, k)))
+                let fixed = match scheme {
+                    QuantScheme::Int8 { group: 0 } => x86_64_amx_int8::pack_fixed(isa, x, m, k),
+                    _ => None,
+                };
+                Some(fixed.map_or_else(|| TileX::Amx(x86_64_amx::pack_x(isa, x, m, k)), TileX::Fixed))
             }
             _ => None,
         }
@@ -318,6 +338,8 @@ impl Kernel {
         match (self.inner, xp) {
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), TileX::Amx(xp)) => x86_64_amx::gemm(isa, xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Amx(isa), TileX::Fixed(xt)) => x86_64_amx_int8::gemm_fixed(isa, xt, w, out),
             #[allow(unreachable_patterns)]
             _ => panic!("tile_gemm: activations packed for another kernel"),
         }
@@ -404,7 +426,10 @@ mod tests {
             assert_eq!(k.name(QuantScheme::Int4 { group: 32 }), "x86_64-i4f32-avx512");
         }
         if let Some(k) = Kernel::new(KernelKind::Amx) {
-            assert_eq!(k.name(QuantScheme::Int8 { group: 0 }), "x86_64-i8bf16-amx");
+            let int8 = matches!(k.inner, Inner::Amx(isa) if isa.has_int8());
+            let i8_name = if int8 { "x86_64-i8fx24-amx" } else { "x86_64-i8bf16-amx" };
+            assert_eq!(k.name(QuantScheme::Int8 { group: 0 }), i8_name);
+            assert_eq!(k.name(QuantScheme::Int8 { group: 128 }), "x86_64-i8bf16-amx");
             assert_eq!(k.name(QuantScheme::F32), "x86_64-f32-avx512");
         }
     }

@@ -2,7 +2,10 @@
 //! `x86_64-i8bf16-amx`, `x86_64-i4bf16-amx`.
 //!
 //! Decode (`m <= GEMV_MAX_M`) and every float scheme keep the AVX-512 code
-//! paths; only the int8 / int4 prefill GEMM runs on the tiles.
+//! paths; only the int8 / int4 prefill GEMM runs on the tiles. On CPUs with
+//! AMX-INT8, per-channel int8 (decode beams and prefill) runs on the
+//! fixed-point kernels of `x86_64_amx_int8.rs` instead, which share this
+//! file's tile plumbing (`Tiles`, `Line`, `transpose16`).
 //!
 //! # Roles
 //! `tdpbf16ps C, A, B` computes `C[16][16] += A[16][32] · B[32][16]` (bf16
@@ -74,7 +77,6 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::fixed::FixedX;
 use super::x86_64_avx512::Avx512Isa;
 use crate::quant::format::Rows;
 
@@ -93,12 +95,13 @@ impl AmxIsa {
         let avx512 = Avx512Isa::new()?;
         let ok = is_x86_feature_detected!("avx512bf16") && amx_cpuid() && amx_permitted();
         // CPUID.(7,0):EDX bit 25: AMX-INT8 (the fixed-point decode tiles).
-        let int8 = (__cpuid_count(7, 0).edx >> 25) & 1 == 1;
+        // AVX512-DQ: the prefill's i64 → f64 finish (`x86_64_amx_int8.rs`).
+        let int8 = (__cpuid_count(7, 0).edx >> 25) & 1 == 1 && is_x86_feature_detected!("avx512dq");
         ok.then_some(AmxIsa { avx512, int8 })
     }
 
     /// Whether the int8 tile products (`tdpbsud`, `tdpbssd`) are available
-    /// for the fixed-point decode GEMV ([`gemv_fixed`]).
+    /// for the fixed-point kernels of `x86_64_amx_int8.rs`.
     pub fn has_int8(self) -> bool {
         self.int8 && self.avx512.has_vnni()
     }
@@ -180,18 +183,18 @@ const KC_BLOCKS: usize = 16;
 /// One 64-byte tile row (also used as 16 f32), cache-line aligned.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
-struct Line([u16; 32]);
+pub(super) struct Line([u16; 32]);
 
-const ZERO_LINE: Line = Line([0; 32]);
+pub(super) const ZERO_LINE: Line = Line([0; 32]);
 
 /// `ldtilecfg` operand: palette 1, tmm0..tmm7 all 16 rows × 64 bytes.
 #[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    _reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
+pub(super) struct TileConfig {
+    pub(super) palette: u8,
+    pub(super) start_row: u8,
+    pub(super) _reserved: [u8; 14],
+    pub(super) colsb: [u16; 16],
+    pub(super) rows: [u8; 16],
 }
 
 static TILE_CONFIG: TileConfig = TileConfig {
@@ -203,16 +206,33 @@ static TILE_CONFIG: TileConfig = TileConfig {
 };
 
 /// Tiles configured on this thread; released on drop.
-struct Tiles {
+pub(super) struct Tiles {
     _isa: AmxIsa,
 }
 
 impl Tiles {
-    fn configure(isa: AmxIsa) -> Tiles {
-        // SAFETY: `isa` proves AMX-TILE and the OS permission; TILE_CONFIG
-        // is a valid palette-1 configuration (64 bytes, reserved bytes zero,
-        // every used tile at most 16 rows × 64 bytes).
-        unsafe { asm!("ldtilecfg [{}]", in(reg) &TILE_CONFIG, options(nostack, readonly, preserves_flags)) };
+    /// Loads [`TILE_CONFIG`] (tmm0..tmm7, 16 rows × 64 bytes each).
+    pub(super) fn configure(isa: AmxIsa) -> Tiles {
+        Tiles::configure_with(isa, &TILE_CONFIG)
+    }
+
+    /// Loads `cfg`.
+    ///
+    /// # Panics
+    /// If `cfg` is not a palette-1 configuration with zero reserved bytes
+    /// and every tile at most 16 rows × 64 bytes.
+    pub(super) fn configure_with(isa: AmxIsa, cfg: &TileConfig) -> Tiles {
+        assert!(
+            cfg.palette == 1
+                && cfg.start_row == 0
+                && cfg._reserved == [0; 14]
+                && cfg.colsb.iter().all(|&c| c <= 64)
+                && cfg.rows.iter().all(|&r| r <= 16),
+            "amx: invalid tile configuration"
+        );
+        // SAFETY: `isa` proves AMX-TILE and the OS permission; `cfg` is a
+        // valid palette-1 configuration (checked above; 64 bytes, aligned).
+        unsafe { asm!("ldtilecfg [{}]", in(reg) cfg, options(nostack, readonly, preserves_flags)) };
         Tiles { _isa: isa }
     }
 }
@@ -324,7 +344,7 @@ static BUTTERFLY: [[[i32; 16]; 2]; 4] = [
 /// (4 stages of 16 `vpermt2d`, swapping off-diagonal blocks of 8, 4, 2, 1).
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
 #[inline]
-fn transpose16(r: &mut [__m512i; 16]) {
+pub(super) fn transpose16(r: &mut [__m512i; 16]) {
     for (stage, b) in [8usize, 4, 2, 1].into_iter().enumerate() {
         // SAFETY: each index table is 16 readable i32.
         let (lo, hi) = unsafe {
@@ -385,7 +405,7 @@ unsafe fn pack_x_block(_isa: AmxIsa, x: &[f32], k: usize, blk: &mut [Line]) {
 }
 
 /// Mask of the first `len` of 16 lanes (`len` may exceed 16).
-fn mask16(len: usize) -> __mmask16 {
+pub(super) fn mask16(len: usize) -> __mmask16 {
     if len >= 16 { 0xFFFF } else { ((1u32 << len) - 1) as __mmask16 }
 }
 
@@ -867,142 +887,5 @@ unsafe fn store_out(w: Rows<'_>, acc: &[Line], nps: usize, mbs: usize, out: &mut
                 unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr(), mask, y) };
             }
         }
-    }
-}
-
-/// `ldtilecfg` operand of [`gemv_fixed`] for `m` activation rows: tmm0..2
-/// the three digit accumulators C_d (16 weight rows × m i32), tmm3 the
-/// weights A (16 rows × 64 int8), tmm4..6 the digits B_d (16 rows of
-/// `4·m` bytes).
-fn fixed_config(m: usize) -> TileConfig {
-    let n = (4 * m) as u16;
-    TileConfig {
-        palette: 1,
-        start_row: 0,
-        _reserved: [0; 14],
-        colsb: [n, n, n, 64, n, n, n, 0, 0, 0, 0, 0, 0, 0, 0, 0],
-        rows: [16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0, 0],
-    }
-}
-
-/// Weight rows per tile group of [`gemv_fixed`].
-const FIXED_TILE_ROWS: usize = 16;
-
-/// Fixed-point int8 decode GEMV on AMX-INT8 tiles (`fixed.rs`): for each
-/// group of 16 weight rows, `C_d += A · B_d` over `k / 64` steps, A the 16
-/// rows' 64 int8 weights loaded straight from the row-major matrix (stride
-/// `k`), B_d digit `d` of the `m` activation rows in VNNI layout (tile row
-/// `t` holds, for each activation row, the digits of `k = 4t..4t+4`);
-/// `tdpbsud` (signed weights × unsigned digits) for digits 0 and 1,
-/// `tdpbssd` for the signed top digit. The integer sums are the VNNI
-/// kernel's, so the outputs are bit-identical to it; one activation row
-/// (greedy decode), rows that do not fill a group, and `k % 64 != 0` go to
-/// that kernel. Each step prefetches 256 bytes (4 steps) ahead in each of
-/// the 16 rows into L1: the A load is where the loop waits (44 % of its
-/// samples).
-///
-/// Measured (avblip bench, OPT-2.7B int8, 2 threads, alternating runs,
-/// medians): with 2 KB of prefetch against the f32 GEMV of 090f3d8, 5 beams
-/// 4.54 vs 4.10 tok/s and greedy on tiles 5.52 vs 5.91 (so m = 1 stays on
-/// VNNI; with no prefetch greedy on tiles was 4.80 vs 6.12); 256 bytes
-/// against 2 KB, 5 beams 6.04 vs 5.38 (1 KB and 512 B in between; into L2
-/// instead of L1, and one group ahead, were no faster).
-///
-/// # Panics
-/// If the tiles lack AMX-INT8, `w` is not per-channel int8, or the shapes
-/// do not match (as `x86_64_avx512::gemv_fixed`).
-pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
-    assert!(isa.has_int8(), "gemv_fixed: no AMX-INT8 / VNNI");
-    let Rows::I8(q, s) = w else { panic!("gemv_fixed: per-channel int8 weights only") };
-    let (m, k) = (out.len(), xp.k());
-    assert_eq!(m, xp.m(), "gemv_fixed: {m} output rows for {} activation rows", xp.m());
-    let n = out.first().map_or(0, |o| o.len());
-    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
-    super::check_rows(k, w, n);
-    // The asm loop runs `k / 64 >= 1` steps (`dec; jnz`): k = 0 never reaches it.
-    let b = match xp.tile_digits() {
-        Some(b) if (2..=16).contains(&m) && k >= 64 => b,
-        _ => return super::x86_64_avx512::gemv_fixed(isa.avx512, xp, w, out),
-    };
-    let groups = n / FIXED_TILE_ROWS;
-    let steps = k / 64;
-    let mut c = [0i32; 3 * FIXED_TILE_ROWS * 16];
-    if groups > 0 {
-        let cfg = fixed_config(m);
-        // SAFETY: `isa` proves AMX-TILE/INT8 and the OS permission; `cfg`
-        // is a valid palette-1 configuration (reserved bytes zero, every
-        // tile at most 16 rows × 64 bytes, A's 64 bytes = 4 · B's 16 rows).
-        unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly, preserves_flags)) };
-        let tiles = Tiles { _isa: isa };
-        let (sb, inc) = (4 * m, 64 * m);
-        for g in 0..groups {
-            let a = q[g * FIXED_TILE_ROWS * k..].as_ptr();
-            let (b0, b1, b2) = (b[0].as_ptr(), b[1].as_ptr(), b[2].as_ptr());
-            let cp = c.as_mut_ptr();
-            // SAFETY: tiles configured above on this thread. A reads 16 rows
-            // of 64 bytes at stride k from row 16g on, steps times (64·steps
-            // = k, check_rows gave n >= 16(g+1) rows); each B_d plane holds
-            // steps · 16 rows of 4m bytes (`tile_digits`); C is 3 · 16 · m
-            // i32 (<= the 768 of `c`). The asm touches only its operands,
-            // the flags and tmm0..tmm7, which compiled Rust code never uses.
-            unsafe {
-                asm!(
-                    "tilezero tmm0",
-                    "tilezero tmm1",
-                    "tilezero tmm2",
-                    "2:",
-                    "mov {p}, {a}",
-                    ".rept 16",
-                    "prefetcht0 [{p} + 256]",
-                    "add {p}, {sa}",
-                    ".endr",
-                    "tileloadd tmm3, [{a} + {sa}]",
-                    "tileloadd tmm4, [{b0} + {sb}]",
-                    "tdpbsud tmm0, tmm3, tmm4",
-                    "tileloadd tmm5, [{b1} + {sb}]",
-                    "tdpbsud tmm1, tmm3, tmm5",
-                    "tileloadd tmm6, [{b2} + {sb}]",
-                    "tdpbssd tmm2, tmm3, tmm6",
-                    "add {a}, 64",
-                    "add {b0}, {inc}",
-                    "add {b1}, {inc}",
-                    "add {b2}, {inc}",
-                    "dec {n}",
-                    "jnz 2b",
-                    "tilestored [{c} + {sb}], tmm0",
-                    "add {c}, {inc}",
-                    "tilestored [{c} + {sb}], tmm1",
-                    "add {c}, {inc}",
-                    "tilestored [{c} + {sb}], tmm2",
-                    a = inout(reg) a => _,
-                    b0 = inout(reg) b0 => _,
-                    b1 = inout(reg) b1 => _,
-                    b2 = inout(reg) b2 => _,
-                    c = inout(reg) cp => _,
-                    n = inout(reg) steps => _,
-                    p = out(reg) _,
-                    sa = in(reg) k,
-                    sb = in(reg) sb,
-                    inc = in(reg) inc,
-                    options(nostack)
-                )
-            };
-            // C_d[r][i] at d · 16m + r · m + i.
-            for r in 0..FIXED_TILE_ROWS {
-                let row = g * FIXED_TILE_ROWS + r;
-                for (i, o) in out.iter_mut().enumerate() {
-                    let t = |d: usize| i64::from(c[d * 16 * m + r * m + i]);
-                    let dot = t(0) + (t(1) << 8) + (t(2) << 16);
-                    o[row] = xp.finish(i, dot, s[row]);
-                }
-            }
-        }
-        drop(tiles);
-    }
-    let r0 = groups * FIXED_TILE_ROWS;
-    if r0 < n {
-        let mut rest: Vec<&mut [f32]> = out.iter_mut().map(|o| &mut o[r0..]).collect();
-        let tail = Rows::I8(&q[r0 * k..n * k], &s[r0..n]);
-        super::x86_64_avx512::gemv_fixed(isa.avx512, xp, tail, &mut rest);
     }
 }
