@@ -13,35 +13,44 @@
 //! to the same row decoded alone, for any `m`, batch or thread count.
 //!
 //! # Roles and tiles
-//! As in `x86_64_amx.rs`, the **weights are A**: 16 rows × 64 int8 loaded
-//! straight from the row-major matrix (stride `k`: no weight packing, no
-//! conversion), and the **activation digits are B** (16 activation rows per
-//! tile, VNNI layout). Per 16 × 16 × 64 block, 3 tile products against the
-//! 4 of the bf16 kernel (`x_hi`, `x_lo`, 32 `k` each), which must also
-//! convert every weight to bf16 first.
+//! As in `x86_64_amx.rs`, the **weights are A** (16 rows × 64 int8, used as
+//! stored: no conversion) and the **activation digits are B** (16
+//! activation rows per tile, VNNI layout). Per 16 × 16 × 64 block, 3 tile
+//! products against the 4 of the bf16 kernel (`x_hi`, `x_lo`, 32 `k` each),
+//! which must also convert every weight to bf16 first. The decode GEMV
+//! loads A straight from the row-major matrix (stride `k`; each tile is
+//! used once); the prefill first copies each `k` chunk of its panel's rows
+//! into contiguous tiles ([`pack_a`]), since it reloads every A tile once
+//! per 16 activation rows.
 //!
 //! Tiles: tmm0..2 the digit accumulators C_d, tmm3 and tmm7 the weights
 //! (alternating steps: tiles are not renamed, so the next A load need not
-//! wait for the last product reading the current one; +4–10 % against one
-//! A register), tmm4..6 the digits B_d. Three C tiles leave no room for a
-//! second weight group, so B is reused across the 16-row weight groups
-//! from L1: the prefill walks `k` in chunks of [`KC_STEPS`] steps, and per
-//! chunk, for each 16-row activation chunk `j` (its B tiles, 3 KB a step,
-//! stay in L1) over every weight group `g` of the task's panel (its A rows
-//! come from DRAM for `j = 0`, from L2 after), reloading C from a
-//! per-thread i32 buffer. The order of every addition is fixed by the
-//! shape (and integer addition is exact anyway).
+//! wait for the last product reading the current one), tmm4..6 the digits
+//! B_d. Three C tiles leave no room for a second weight group, so B is
+//! reused across the 16-row weight groups from L1: the prefill walks `k`
+//! in chunks of [`KC_STEPS`] steps, and per chunk, for each 16-row
+//! activation chunk `j` (its B tiles, 3 KB a step, stay in L1) over every
+//! weight group `g` of the task's panel (A tiles in L2), reloading C from a
+//! per-thread i32 buffer; after the last chunk each C triple is scaled
+//! and written out while it is in L1. The order of every addition is fixed
+//! by the shape (and integer addition is exact anyway).
 //!
-//! Measured (OPT-2.7B shapes, per-channel int8, 2 threads, best of 15
-//! interleaved runs; the bf16 tiles of `x86_64_amx.rs` in parentheses,
-//! `quickbench_prefill`): m = 64 × 2560 × 2560 1.14 TFLOP/s (0.72),
-//! 300 × 2560 × 2560 1.12 (0.95), 64 × 10240 × 2560 1.37 (0.59),
-//! 300 × 2560 × 10240 1.15. Tried and dropped: chunks of 16 or 40 steps
-//! (−2 to −15 % at m ≤ 300), software prefetch of the next group's rows
-//! into L1 and of the next chunk's into L2 (−15 %), and copying each
-//! chunk's weight rows into contiguous tiles first (equal at m = 300, −15 %
-//! at m = 64): the loop is bound by the tile unit, about 38 cycles per
-//! product, not by the strided A loads.
+//! Measured:
+//! * In the model (`avblip bench`, OPT-2.7B random int8, 2 threads,
+//!   alternating runs, medians of 5): prefill of 64 tokens 0.56 s against
+//!   0.80 s on the bf16 tiles, of 300 tokens 2.28 against 2.52 s. Copying A
+//!   (with the next chunk prefetched into L2 during the copy) against
+//!   strided loads from the mmapped matrix with software prefetch: 2.56
+//!   against 2.92 s at 300 tokens, 0.65 against 0.69 s at 64 (strided tile
+//!   loads touch 16 pages each). The finish fused into the last chunk, one
+//!   f32 transpose instead of three i32 ones: 2.28 against 2.37 s.
+//! * Per shape, cache-warm (2 threads, best of 15 interleaved runs; bf16
+//!   tiles in parentheses): 64 × 2560 × 2560 1.14 TFLOP/s (0.72),
+//!   300 × 2560 × 2560 1.12 (0.95), 64 × 10240 × 2560 1.37 (0.59). Two A
+//!   registers against one: +4–10 %; chunks of 16 or 40 steps instead of
+//!   8: −2 to −15 %. 1.1 TFLOP/s is about 52 M tile products a second per
+//!   core, one per ~40 cycles at an assumed 2 GHz (this VM exposes no cycle
+//!   counters), against a nominal 16.
 #![allow(clippy::incompatible_msrv)] // AVX-512 intrinsics: rustc >= 1.89, see x86_64_avx512.rs
 #![deny(unsafe_op_in_unsafe_fn)]
 #![warn(clippy::undocumented_unsafe_blocks)]
