@@ -72,6 +72,20 @@ const GROUP: usize = 16;
 const STEP_K: usize = 64;
 /// Tile lines per step and activation chunk: three digit tiles of 16 rows.
 const STEP_LINES: usize = DIGITS * GROUP;
+/// Most 16-row activation chunks for which [`gemm_fixed`] loads A straight
+/// from the weight matrix; from 3 on it copies A first ([`pack_a`]). With
+/// one or two uses per A tile the copy costs more than strided loads
+/// (Q-former, 32 queries: `pack_a` was 12 % of its samples).
+const DIRECT_MAX_CHUNKS: usize = 2;
+
+/// The bytes of `lines`.
+fn line_bytes(lines: &mut [Line]) -> &mut [u8] {
+    // SAFETY: `Line` is 64 bytes of plain data (repr(C), align 64, no
+    // padding), every bit pattern is valid for u8, and the borrow of
+    // `lines` is carried over.
+    unsafe { core::slice::from_raw_parts_mut(lines.as_mut_ptr().cast::<u8>(), lines.len() * 64) }
+}
+
 /// Tile steps per `k` chunk of [`gemm_fixed`] (512 `k`: 24 KB of B tiles
 /// per activation chunk, 8 KB of A rows per weight group).
 const KC_STEPS: usize = 8;
@@ -220,10 +234,10 @@ unsafe fn pack_fixed_chunk(_isa: AmxIsa, x: &[f32], k: usize, blk: &mut [Line], 
 /// `C_d += Σ_steps A · B_d` for one weight group and one activation chunk.
 ///
 /// # Safety
-/// Tiles configured as [`Tiles::configure`] on this thread; `a` covers 16
-/// rows at stride `k` of `64 · steps` bytes each, `b` `steps · 48` lines,
-/// `c` 48 lines; `steps >= 1`.
-unsafe fn micro(a: *const i8, b: *const Line, c: *mut Line, steps: usize, zero: bool) {
+/// Tiles configured as [`Tiles::configure`] on this thread; `a` covers
+/// `steps` A tiles, tile `t` at `a + t · ainc`, its 16 rows `sa` bytes
+/// apart; `b` `steps · 48` lines, `c` 48 lines.
+unsafe fn micro(a: *const i8, sa: usize, ainc: usize, b: *const Line, c: *mut Line, steps: usize, zero: bool) {
     let s = 64usize;
     // SAFETY: the caller configured the tiles and guarantees the ranges;
     // the asm reads A/B/C tiles and writes C tiles only, in those ranges,
@@ -248,28 +262,29 @@ unsafe fn micro(a: *const i8, b: *const Line, c: *mut Line, steps: usize, zero: 
             // tiles are not renamed, so the next step's A load need not
             // wait for the last product that reads the current one.
             "5:",
-            "tileloadd tmm3, [{a} + {s}]",
+            "tileloadd tmm3, [{a} + {sa}]",
             "tileloadd tmm4, [{b} + {s}]",
             "tdpbsud tmm0, tmm3, tmm4",
             "tileloadd tmm5, [{b} + {s} + 1024]",
             "tdpbsud tmm1, tmm3, tmm5",
             "tileloadd tmm6, [{b} + {s} + 2048]",
             "tdpbssd tmm2, tmm3, tmm6",
-            "tileloadd tmm7, [{a} + {s} + 1024]",
+            "add {a}, {ainc}",
+            "tileloadd tmm7, [{a} + {sa}]",
             "tileloadd tmm4, [{b} + {s} + 3072]",
             "tdpbsud tmm0, tmm7, tmm4",
             "tileloadd tmm5, [{b} + {s} + 4096]",
             "tdpbsud tmm1, tmm7, tmm5",
             "tileloadd tmm6, [{b} + {s} + 5120]",
             "tdpbssd tmm2, tmm7, tmm6",
-            "add {a}, 2048",
+            "add {a}, {ainc}",
             "add {b}, 6144",
             "dec {n}",
             "jnz 5b",
             "6:",
             "test {odd}, {odd}",
             "jz 7f",
-            "tileloadd tmm3, [{a} + {s}]",
+            "tileloadd tmm3, [{a} + {sa}]",
             "tileloadd tmm4, [{b} + {s}]",
             "tdpbsud tmm0, tmm3, tmm4",
             "tileloadd tmm5, [{b} + {s} + 1024]",
@@ -283,6 +298,8 @@ unsafe fn micro(a: *const i8, b: *const Line, c: *mut Line, steps: usize, zero: 
             z = in(reg) zero as usize,
             c = in(reg) c,
             s = in(reg) s,
+            sa = in(reg) sa,
+            ainc = in(reg) ainc,
             a = inout(reg) a => _,
             b = inout(reg) b => _,
             n = inout(reg) steps / 2 => _,
@@ -315,27 +332,54 @@ pub(crate) fn gemm_fixed(isa: AmxIsa, xt: &FixedTiles, w: Rows<'_>, out: &mut [&
         ABUF.with_borrow_mut(|apack| {
             acc.resize(chunks * groups * STEP_LINES, ZERO_LINE);
             apack.resize(groups * KC_STEPS.min(steps) * GROUP, ZERO_LINE);
+            // Up to DIRECT_MAX_CHUNKS activation chunks the A tiles are
+            // loaded straight from the matrix (the last, partial group from
+            // a zero-padded copy of its rows); with more, each chunk of k is
+            // copied into contiguous tiles first (`pack_a`).
+            let (full, direct) = (n / GROUP, chunks <= DIRECT_MAX_CHUNKS);
+            if direct && full < groups {
+                apack.clear();
+                apack.resize(GROUP * k / STEP_K, ZERO_LINE);
+                let pad = line_bytes(apack);
+                for (r, row) in (full * GROUP..n).enumerate() {
+                    for (d, &v) in pad[r * k..(r + 1) * k].iter_mut().zip(&q[row * k..(row + 1) * k]) {
+                        *d = v as u8;
+                    }
+                }
+            }
             let tiles = Tiles::configure(isa);
             // The first chunk of every row, into L2 (later chunks are
-            // prefetched while the previous one is copied).
+            // prefetched one chunk ahead).
             prefetch_rows(q.as_ptr(), k, 0..n, 0, KC_STEPS.min(steps) * STEP_K);
             let mut c0 = 0;
             while c0 < steps {
                 let nk = KC_STEPS.min(steps - c0);
                 let next = (steps - c0 - nk).min(KC_STEPS) * STEP_K;
-                // SAFETY: the token proves the features; check_rows passed,
-                // 64 (c0 + nk) <= k, apack holds groups · nk · 16 lines.
-                unsafe { pack_a(q, k, n, c0, nk, next, apack) };
+                if direct {
+                    prefetch_rows(q.as_ptr(), k, 0..n, (c0 + nk) * STEP_K, next);
+                } else {
+                    // SAFETY: the token proves the features; check_rows passed,
+                    // 64 (c0 + nk) <= k, apack holds groups · nk · 16 lines.
+                    unsafe { pack_a(q, k, n, c0, nk, next, apack) };
+                }
                 for j in 0..chunks {
                     let b = xt.lines[(j * steps + c0) * STEP_LINES..].as_ptr();
                     for g in 0..groups {
-                        let a = apack[g * nk * GROUP..].as_ptr().cast::<i8>();
+                        // (A, row stride, bytes per step)
+                        let (a, sa, ainc) = match (direct, g < full) {
+                            (false, _) => (apack[g * nk * GROUP..].as_ptr().cast::<i8>(), STEP_K, GROUP * STEP_K),
+                            (true, true) => (q[g * GROUP * k + c0 * STEP_K..].as_ptr(), k, STEP_K),
+                            (true, false) => (line_bytes(apack)[c0 * STEP_K..].as_ptr().cast::<i8>(), k, STEP_K),
+                        };
                         let c = acc[(j * groups + g) * STEP_LINES..][..STEP_LINES].as_mut_ptr();
                         // SAFETY: tiles configured above on this thread; A:
-                        // nk contiguous 16-line tiles of group g in `apack`
-                        // (stride 64, 1 KB a step); B: steps - c0 >= nk steps
+                        // nk tiles of group g, either contiguous in `apack`
+                        // (pack_a) or 16 rows at stride k from column 64 c0,
+                        // 64 nk bytes each (64 (c0 + nk) <= k), of `q`
+                        // (check_rows gave n >= 16 (g + 1) rows) or of the
+                        // 16-row zero-padded copy; B: steps - c0 >= nk steps
                         // of chunk j; C: 48 lines.
-                        unsafe { micro(a, b, c, nk, c0 == 0) };
+                        unsafe { micro(a, sa, ainc, b, c, nk, c0 == 0) };
                         if c0 + nk == steps {
                             // The tile's final sums, while they are in L1.
                             let tile = &acc[(j * groups + g) * STEP_LINES..][..STEP_LINES];
