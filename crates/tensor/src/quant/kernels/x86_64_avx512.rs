@@ -731,6 +731,15 @@ pub(super) fn dequant(_isa: Avx512Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
 /// How far ahead of each weight row [`dot_rows_vnni`] prefetches (bytes).
 /// `quickbench_dram`, one run: none 16–18 GB/s, 1 KB 19–22, 2–4 KB 19–24.
 const VNNI_PF_BYTES: usize = 2048;
+/// A second prefetch of [`dot_rows_vnni`] and the int4 kernel, into L2
+/// (`prefetcht1`), this far ahead. The likely reason it helps (this VM has
+/// no counters to confirm it): each L1 prefetch holds one of a core's ~16
+/// line-fill buffers, too few lines in flight to cover DRAM latency, while
+/// L2 prefetches queue in the L2's larger miss queue. OPT-2.7B greedy decode (`avblip
+/// bench`, 2 threads, alternating runs, medians of 6): int8 7.12 → 8.47 tok/s,
+/// int4-g32 7.60 → 8.43 (of 5); 3 KB and 6 KB ahead were no better than 4 KB,
+/// and the same second prefetch in the beam tile loop gave nothing.
+const VNNI_PF_L2_BYTES: usize = 4096;
 
 /// VNNI fixed-point int8 GEMV (see `fixed.rs`): for `RR` weight rows of
 /// stride `k` and `MX` activation rows (digit planes at `d[i]`, plane
@@ -750,6 +759,7 @@ unsafe fn dot_rows_vnni<const RR: usize, const MX: usize>(
 ) -> [[[i32; DIGITS]; RR]; MX] {
     let mut acc = [[[_mm512_setzero_si512(); DIGITS]; RR]; MX];
     let ahead = w.cast::<u8>().wrapping_add(VNNI_PF_BYTES);
+    let ahead2 = w.cast::<u8>().wrapping_add(VNNI_PF_L2_BYTES);
     let mut j = 0;
     while j + 64 <= k {
         // SAFETY: j + 64 <= k <= kp; as the caller guarantees.
@@ -757,6 +767,7 @@ unsafe fn dot_rows_vnni<const RR: usize, const MX: usize>(
         for r in 0..RR {
             // A prefetch is a hint: it never faults, any address is fine.
             _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(r * k + j).cast());
+            _mm_prefetch::<_MM_HINT_T1>(ahead2.wrapping_add(r * k + j).cast());
         }
         j += 64;
     }
@@ -938,6 +949,7 @@ unsafe fn dot_row_i4g_vnni(
     let plane = 128 * steps;
     let (bytes, blocks) = (k / 2, k / 32);
     let ahead = w.wrapping_add(VNNI_PF_BYTES);
+    let ahead2 = w.wrapping_add(VNNI_PF_L2_BYTES);
     let mut acc = _mm256_setzero_pd();
     for st in 0..steps {
         let (o, nb) = (st * 64, (blocks - 4 * st).min(4));
@@ -950,6 +962,7 @@ unsafe fn dot_row_i4g_vnni(
             }
         };
         _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(o).cast());
+        _mm_prefetch::<_MM_HINT_T1>(ahead2.wrapping_add(o).cast());
         let ulo = _mm512_and_si512(b, low);
         let uhi = _mm512_and_si512(_mm512_srli_epi16::<4>(b), low);
         let (qlo, qhi) = (_mm512_sub_epi8(ulo, eight), _mm512_sub_epi8(uhi, eight));
