@@ -63,7 +63,7 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::fixed::{DIGITS, FixedX, MAX_K, QMAX};
-use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, mask16, transpose16};
+use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, give_back_lines, mask16, take_lines, transpose16};
 use crate::quant::format::Rows;
 
 /// Weight rows per A tile, activation rows per B tile.
@@ -117,15 +117,7 @@ thread_local! {
 
 impl Drop for FixedTiles {
     fn drop(&mut self) {
-        // Hand the buffer back for the next call (skipped if busy).
-        let lines = std::mem::take(&mut self.lines);
-        TBUF.with(|b| {
-            if let Ok(mut b) = b.try_borrow_mut()
-                && b.capacity() < lines.capacity()
-            {
-                *b = lines;
-            }
-        });
+        give_back_lines(&TBUF, std::mem::take(&mut self.lines));
     }
 }
 
@@ -143,7 +135,7 @@ pub(crate) fn pack_fixed(isa: AmxIsa, x: &[f32], m: usize, k: usize) -> Option<F
     }
     let (chunks, steps) = (m.div_ceil(GROUP), k / STEP_K);
     let per_chunk = steps * STEP_LINES;
-    let mut lines = TBUF.with(|b| b.try_borrow_mut().map(|mut b| std::mem::take(&mut *b)).unwrap_or_default());
+    let mut lines = take_lines(&TBUF);
     // Every line is overwritten below (padding rows as zeros).
     lines.resize(chunks * per_chunk, ZERO_LINE);
     lines.truncate(chunks * per_chunk);
