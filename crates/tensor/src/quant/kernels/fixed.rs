@@ -392,6 +392,13 @@ mod tests {
         x
     }
 
+    /// The `m × n` outputs `f` writes into NaN-filled rows.
+    fn outputs(m: usize, n: usize, f: impl FnOnce(&mut [&mut [f32]])) -> Vec<Vec<f32>> {
+        let mut rows = vec![vec![f32::NAN; n]; m];
+        f(&mut rows.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+        rows
+    }
+
     /// Asserts `got[i][r]` and `want[i][r]` have the same bits everywhere.
     fn assert_same_bits(got: &[Vec<f32>], want: &[Vec<f32>], what: &str) {
         assert_eq!(got.len(), want.len(), "{what}: rows");
@@ -420,8 +427,7 @@ mod tests {
                 for m in 1..=8 {
                     let x = activations(&mut rng, m, k);
                     let xp = FixedX::pack(&x, m, k).expect("finite");
-                    let mut want = vec![vec![f32::NAN; n]; m];
-                    gemv_i8(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+                    let want = outputs(m, n, |o| gemv_i8(&xp, q.rows(0, n), o));
                     for kernel in &kernels {
                         let name = kernel.decode_name(scheme);
                         if !name.contains("fx24") {
@@ -437,12 +443,7 @@ mod tests {
                             (2..=max_m).contains(&m) && name.contains("amx") && k % 64 == 0
                         );
                         let xk = packed.unwrap_or_else(|| Packed::I8(FixedX::pack(&x, m, k).unwrap()));
-                        let mut got = vec![vec![f32::NAN; n]; m];
-                        kernel.gemv_fixed(
-                            &xk,
-                            q.rows(0, n),
-                            &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
-                        );
+                        let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
                         assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
                     }
@@ -477,17 +478,11 @@ mod tests {
                 for m in [9usize, 16, 17, 33, 64] {
                     let x = activations(&mut rng, m, k);
                     let xp = FixedX::pack(&x, m, k).expect("finite");
-                    let mut want = vec![vec![f32::NAN; n]; m];
-                    gemv_i8(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+                    let want = outputs(m, n, |o| gemv_i8(&xp, q.rows(0, n), o));
                     for kernel in &kernels {
                         let xt = kernel.pack_tile_x(scheme, &x, m, k).expect("tiles");
                         assert!(matches!(xt, TileX::Fixed(_)), "m={m} k={k}: not packed as fixed point");
-                        let mut got = vec![vec![f32::NAN; n]; m];
-                        kernel.tile_gemm(
-                            &xt,
-                            q.rows(0, n),
-                            &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
-                        );
+                        let got = outputs(m, n, |o| kernel.tile_gemm(&xt, q.rows(0, n), o));
                         assert_same_bits(&got, &want, &format!("{} prefill m={m} n={n} k={k}", kernel.name(scheme)));
                         cases += 1;
                     }
@@ -515,8 +510,7 @@ mod tests {
             let Rows::I8(qv, s) = q.rows(0, n) else { unreachable!() };
             let x = activations(&mut rng, m, k);
             let xp = FixedX::pack(&x, m, k).unwrap();
-            let mut out = vec![vec![0.0f32; n]; m];
-            gemv_i8(&xp, q.rows(0, n), &mut out.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+            let out = outputs(m, n, |o| gemv_i8(&xp, q.rows(0, n), o));
             for i in 0..m {
                 let xi = &x[i * k..(i + 1) * k];
                 let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
@@ -553,8 +547,7 @@ mod tests {
                 for m in 1..=3 {
                     let x = activations(&mut rng, m, k);
                     let xp = FixedI4::pack(&x, m, k).unwrap();
-                    let mut want = vec![vec![f32::NAN; n]; m];
-                    gemv_i4g(&xp, q.rows(0, n), &mut want.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>());
+                    let want = outputs(m, n, |o| gemv_i4g(&xp, q.rows(0, n), o));
                     for i in 0..m {
                         let xi = &x[i * k..(i + 1) * k];
                         let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
@@ -574,13 +567,8 @@ mod tests {
                             continue;
                         }
                         assert_eq!(kernel.pack_gemv_x(scheme, &x, m, k).is_some(), m <= MAX_M_I4, "{name} m={m}");
-                        let mut got = vec![vec![f32::NAN; n]; m];
                         let xk = Packed::I4(FixedI4::pack(&x, m, k).unwrap());
-                        kernel.gemv_fixed(
-                            &xk,
-                            q.rows(0, n),
-                            &mut got.iter_mut().map(|v| &mut v[..]).collect::<Vec<_>>(),
-                        );
+                        let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
                         assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
                     }

@@ -323,13 +323,15 @@ pub(crate) fn gemm_fixed(isa: AmxIsa, xt: &FixedTiles, w: Rows<'_>, out: &mut [&
     CBUF.with_borrow_mut(|acc| {
         ABUF.with_borrow_mut(|apack| {
             acc.resize(chunks * groups * STEP_LINES, ZERO_LINE);
-            apack.resize(groups * KC_STEPS.min(steps) * GROUP, ZERO_LINE);
             // Up to DIRECT_MAX_CHUNKS activation chunks the A tiles are
             // loaded straight from the matrix (the last, partial group from
-            // a zero-padded copy of its rows); with more, each chunk of k is
-            // copied into contiguous tiles first (`pack_a`).
+            // a zero-padded copy of its rows in `apack`); with more, each
+            // chunk of k is copied into contiguous tiles in `apack` first
+            // (`pack_a`).
             let (full, direct) = (n / GROUP, chunks <= DIRECT_MAX_CHUNKS);
-            if direct && full < groups {
+            if !direct {
+                apack.resize(groups * KC_STEPS.min(steps) * GROUP, ZERO_LINE);
+            } else if full < groups {
                 apack.clear();
                 apack.resize(GROUP * k / STEP_K, ZERO_LINE);
                 let pad = line_bytes(apack);
