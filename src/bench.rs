@@ -44,6 +44,11 @@ pub struct BenchArgs {
     /// for the prefill path (all positions at once) and the decode path (one position per step).
     #[arg(long, value_name = "f32|DIR")]
     pub accuracy_vs: Option<String>,
+    /// With --accuracy-vs: the prompts, one per non-empty line of FILE (tokenized by the model
+    /// directory's tokenizer, each cut to its first 64 tokens), instead of the 10 built-in
+    /// sentences (about 200 positions, too few to resolve agreement finer than ±0.5 %).
+    #[arg(long, value_name = "FILE", requires = "accuracy_vs")]
+    pub accuracy_texts: Option<PathBuf>,
 }
 
 /// Fixed English prompts for `--accuracy-vs` when the model directory has a tokenizer (else
@@ -74,14 +79,30 @@ struct Accuracy {
 }
 
 /// [`Accuracy`] of `model` against `reference` (whose logits come from its prefill path).
-fn accuracy(dir: &Path, model: &OptModel, reference: &OptModel) -> Result<Accuracy> {
+fn accuracy(dir: &Path, texts: Option<&Path>, model: &OptModel, reference: &OptModel) -> Result<Accuracy> {
     let v = model.vocab_size();
     if reference.vocab_size() != v {
         bail!("--accuracy-vs: the reference has {} logits, the model {v}", reference.vocab_size());
     }
-    let prompts: Vec<Vec<u32>> = match avblip_tokenizer::Tokenizer::from_dir(dir) {
-        Ok(tok) => ACCURACY_TEXTS.iter().map(|t| tok.encode(t)).collect(),
-        Err(_) => (0..ACCURACY_PROMPTS)
+    let prompts: Vec<Vec<u32>> = match (texts, avblip_tokenizer::Tokenizer::from_dir(dir)) {
+        (Some(file), Ok(tok)) => {
+            let text = std::fs::read_to_string(file)
+                .with_context(|| format!("--accuracy-texts: reading {}", file.display()))?;
+            let prompts: Vec<Vec<u32>> = text
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .map(|l| tok.encode(l.trim()).into_iter().take(ACCURACY_LEN).collect())
+                .collect();
+            if prompts.is_empty() {
+                bail!("--accuracy-texts: {} has no non-empty line", file.display());
+            }
+            prompts
+        }
+        (Some(_), Err(e)) => {
+            return Err(e).with_context(|| format!("--accuracy-texts needs a tokenizer in {}", dir.display()));
+        }
+        (None, Ok(tok)) => ACCURACY_TEXTS.iter().map(|t| tok.encode(t)).collect(),
+        (None, Err(_)) => (0..ACCURACY_PROMPTS)
             .map(|p| (0..ACCURACY_LEN).map(|i| 100 + ((p * ACCURACY_LEN + i) as u32 * 7919) % 40000).collect())
             .collect(),
     };
@@ -298,7 +319,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             };
             let (reference, _rck) =
                 OptModel::from_dir(&rdir).with_context(|| format!("loading the reference {}", rdir.display()))?;
-            Some((rdir.display().to_string(), accuracy(&dir, &model, &reference)?))
+            Some((rdir.display().to_string(), accuracy(&dir, a.accuracy_texts.as_deref(), &model, &reference)?))
         }
     };
     let mut report = json!({
@@ -310,7 +331,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         "peak_rss_bytes": peak_rss(),
     });
     if let Some((rdir, acc)) = &acc {
-        report["accuracy"] = json!({"reference": rdir, "positions": acc.positions,
+        let texts = a.accuracy_texts.as_ref().map(|p| p.display().to_string());
+        report["accuracy"] = json!({"reference": rdir, "texts": texts, "positions": acc.positions,
             "top1_agreement": acc.prefill.0, "max_dlogit_rel": acc.prefill.1,
             "decode_top1_agreement": acc.decode.0, "decode_max_dlogit_rel": acc.decode.1});
     }

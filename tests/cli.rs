@@ -196,3 +196,37 @@ fn score_reproduces_the_coco_caption_worked_example() {
     let m = err(&["score", "--refs", path(&r), "--hyps", path(&h), "--no-meteor"]);
     assert!(m.contains('2') && m.contains('3'), "{m}");
 }
+
+#[test]
+fn bench_accuracy_over_a_texts_file() {
+    let model = fixture("opt/tiny-preln");
+    let dir = tmpdir("acc-texts");
+    let texts = dir.join("texts.txt");
+    let lines = ["pick fish from pan, place fish on paper towel", "Now I will stir the soup in the pot."];
+    std::fs::write(&texts, format!("{}\n\n  \n{}\n", lines[0], lines[1])).unwrap();
+    let tokens: usize = lines
+        .iter()
+        .map(|t| ids(&ok_json(&["tokenize", "--tokenizer", path(&model), "--text", t, "--json"])).len().min(64))
+        .sum();
+    let bench = |texts: &Path| -> Vec<String> {
+        let args = ["bench", "--shape", path(&model), "--prompt-tokens", "4", "--new-tokens", "2"];
+        let acc = ["--accuracy-vs", path(&model), "--accuracy-texts", path(texts), "--json"];
+        args.iter().chain(&acc).map(|a| a.to_string()).collect()
+    };
+    let args = bench(&texts);
+    let v = ok_json(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let acc = &v["accuracy"];
+    // Blank lines are skipped; every token of the two lines is a position.
+    assert_eq!(acc["positions"].as_u64(), Some(tokens as u64), "{acc}");
+    assert_eq!(acc["texts"].as_str(), Some(path(&texts)));
+    // The model against itself: the same prefill, so the same top-1 everywhere.
+    assert_eq!(acc["top1_agreement"].as_f64(), Some(1.0), "{acc}");
+    assert_eq!(acc["max_dlogit_rel"].as_f64(), Some(0.0), "{acc}");
+    // An empty file is an error that names it.
+    let empty = dir.join("empty.txt");
+    std::fs::write(&empty, "\n \n").unwrap();
+    let args = bench(&empty);
+    let m = err(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(m.contains("empty.txt") && m.contains("no non-empty line"), "{m}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
