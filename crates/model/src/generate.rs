@@ -106,6 +106,16 @@ pub fn generate(
     cfg: &GenerationConfig,
     record_logits: bool,
 ) -> Result<GenerateOutput, ModelError> {
+    // Other workers keep polling between the steps, not only within them (see `busy_workers`).
+    avblip_tensor::busy_workers(|| generate_inner(model, prefix, cfg, record_logits))
+}
+
+fn generate_inner(
+    model: &OptModel,
+    prefix: &Prefix,
+    cfg: &GenerationConfig,
+    record_logits: bool,
+) -> Result<GenerateOutput, ModelError> {
     let e = model.embed_dim();
     if prefix.len == 0 {
         return Err(ModelError::Input("empty prompt: give at least one token or embedding".into()));

@@ -370,6 +370,19 @@ impl OptModel {
         t: usize,
         cache: &mut KvCache,
         all_logits: bool,
+        hidden: Option<&mut Vec<Vec<f32>>>,
+    ) -> Result<Vec<f32>, ModelError> {
+        // Other workers poll between the layers' parallel regions (see `busy_workers`).
+        avblip_tensor::busy_workers(|| self.forward_inner(embeds, b, t, cache, all_logits, hidden))
+    }
+
+    fn forward_inner(
+        &self,
+        embeds: &[f32],
+        b: usize,
+        t: usize,
+        cache: &mut KvCache,
+        all_logits: bool,
         mut hidden: Option<&mut Vec<Vec<f32>>>,
     ) -> Result<Vec<f32>, ModelError> {
         let c = &self.config;

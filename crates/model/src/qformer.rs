@@ -177,6 +177,11 @@ impl QFormer {
     /// `queries`: `[nq, hidden]`; `encoder`: `[s, encoder_hidden_size]`
     /// (`s ≥ 1`). Returns `last_hidden_state` `[nq, hidden]`.
     pub fn forward(&self, queries: &[f32], nq: usize, encoder: &[f32], s: usize) -> Vec<f32> {
+        // Other workers poll between the layers' parallel regions (see `busy_workers`).
+        avblip_tensor::busy_workers(|| self.forward_inner(queries, nq, encoder, s))
+    }
+
+    fn forward_inner(&self, queries: &[f32], nq: usize, encoder: &[f32], s: usize) -> Vec<f32> {
         let heads = self.config.num_attention_heads;
         let mut x = queries[..nq * self.config.hidden_size].to_vec();
         self.layernorm.forward(&mut x);

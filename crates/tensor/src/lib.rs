@@ -38,5 +38,5 @@ mod pool;
 pub mod quant;
 mod storage;
 
-pub use pool::{ThreadPool, default_num_threads, physical_cores};
+pub use pool::{ThreadPool, busy_workers, default_num_threads, physical_cores};
 pub use storage::{Buffer, ByteSource, Bytes};
