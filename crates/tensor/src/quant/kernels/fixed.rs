@@ -32,7 +32,9 @@
 //! The AMX kernels (`x86_64_amx_int8::gemv_fixed` for beams,
 //! `x86_64_amx_int8::gemm_fixed` for prefill) multiply 16 weight rows by up
 //! to 16 activation rows per tile product and have a signed × signed form
-//! for the top digit; their sums are the same integers.
+//! for the top digit; for up to 5 rows (beams) one tile holds every digit,
+//! the top one offset by 128 like the weights above ([`TileDigits::Fused`]).
+//! Their sums are the same integers.
 //!
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
@@ -83,7 +85,28 @@ pub(crate) struct FixedX {
     /// Per row: `Σ_j d₂[j]`.
     top_sum: Vec<i32>,
     /// The digits as AMX B tiles ([`FixedX::with_tile_digits`]).
-    tiles: Option<[Vec<u8>; DIGITS]>,
+    tiles: Option<TileDigits>,
+}
+
+/// Most activation rows whose three digits share one AMX B tile
+/// ([`TileDigits::Fused`]): `3m` digit columns and one constant column fit
+/// the tile's 16 i32 columns.
+pub(crate) const FUSED_MAX_M: usize = 5;
+
+/// The digits of [`FixedX`] laid out as AMX-INT8 B tiles, per 64-wide `k`
+/// step `c` 16 tile rows; tile row `t` holds, per column, the 4 digits of
+/// `k = 64c + 4t .. 64c + 4t + 4`.
+pub(crate) enum TileDigits {
+    /// One tile per digit `d` (`[d][c]`, 16 rows of `4m` bytes): column `i`
+    /// is row `i`'s digit `d`, the top one signed (`tdpbssd`).
+    Planes([Vec<u8>; DIGITS]),
+    /// All three digits of `m <= FUSED_MAX_M` rows in one tile (`[c]`, 16 rows
+    /// of 64 bytes), so one `tdpbsud` per step computes every digit sum:
+    /// column `d·m + i` is row `i`'s digit `d`, the signed top digit made
+    /// unsigned as `d₂ + 128` (`xor 0x80`); column `3m` is the constant 128,
+    /// so its sum `128 · Σ q` turns the top column's `Σ q · (d₂ + 128)` back
+    /// into `Σ q · d₂`; the other columns are 0.
+    Fused(Vec<u8>),
 }
 
 impl FixedX {
@@ -138,32 +161,50 @@ impl FixedX {
         Some(p)
     }
 
-    /// Adds the digits in AMX B-tile layout (`k % 64 == 0` only, else
-    /// unchanged): per digit `d`, for each 64-wide `k` step `c`, 16 tile rows
-    /// of `4m` bytes; row `t` holds, for activation row `i`, the digits of
-    /// `k = 64c + 4t .. 64c + 4t + 4` at bytes `4i..4i + 4`.
+    /// Adds the digits as AMX B tiles ([`TileDigits`]; `k % 64 == 0` only,
+    /// else unchanged): [`TileDigits::Fused`] for `m <= FUSED_MAX_M`, else
+    /// [`TileDigits::Planes`].
     pub(crate) fn with_tile_digits(mut self) -> Self {
         let (m, k, kp) = (self.m, self.k, self.kp);
         if !k.is_multiple_of(64) {
             return self;
         }
-        let tiles = core::array::from_fn(|d| {
-            let mut b = vec![0u8; m * k];
-            for i in 0..m {
-                let plane = &self.planes(i)[d * kp..d * kp + k];
-                for (q, quad) in plane.chunks_exact(4).enumerate() {
-                    // quad q = 16c + t of row i → tile row 16c + t, column i.
-                    b[q * 4 * m + 4 * i..q * 4 * m + 4 * i + 4].copy_from_slice(quad);
+        // Quad q = 16c + t of a digit plane goes to step c, tile row t.
+        let tiles = if m <= FUSED_MAX_M {
+            let mut b = vec![0u8; k * 16];
+            for q in 0..k / 4 {
+                let row = &mut b[q * 64..q * 64 + 64];
+                for i in 0..m {
+                    let planes = self.planes(i);
+                    for d in 0..DIGITS {
+                        let col = 4 * (d * m + i);
+                        row[col..col + 4].copy_from_slice(&planes[d * kp + 4 * q..d * kp + 4 * q + 4]);
+                        if d == DIGITS - 1 {
+                            row[col..col + 4].iter_mut().for_each(|v| *v ^= 0x80);
+                        }
+                    }
                 }
+                row[12 * m..12 * m + 4].fill(128);
             }
-            b
-        });
+            TileDigits::Fused(b)
+        } else {
+            TileDigits::Planes(core::array::from_fn(|d| {
+                let mut b = vec![0u8; m * k];
+                for i in 0..m {
+                    let plane = &self.planes(i)[d * kp..d * kp + k];
+                    for (q, quad) in plane.chunks_exact(4).enumerate() {
+                        b[q * 4 * m + 4 * i..q * 4 * m + 4 * i + 4].copy_from_slice(quad);
+                    }
+                }
+                b
+            }))
+        };
         self.tiles = Some(tiles);
         self
     }
 
     /// The B tiles of [`FixedX::with_tile_digits`], if built.
-    pub(crate) fn tile_digits(&self) -> Option<&[Vec<u8>; DIGITS]> {
+    pub(crate) fn tile_digits(&self) -> Option<&TileDigits> {
         self.tiles.as_ref()
     }
 
@@ -419,9 +460,9 @@ mod tests {
         let scheme = QuantScheme::Int8 { group: 0 };
         let mut rng = Rng(0x0f1c_ed24);
         let mut cases = 0;
-        for k in [1usize, 17, 63, 64, 65, 130, 640, 2565] {
+        for k in [1usize, 17, 63, 64, 65, 130, 192, 640, 2565] {
             // 16-row tile groups and the rest (AMX), blocks of 3 (VNNI, two rows).
-            for n in [1usize, 2, 3, 9, 16, 37] {
+            for n in [1usize, 2, 3, 9, 16, 37, 80] {
                 let w = rng.vec(n * k);
                 let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
                 for m in 1..=8 {

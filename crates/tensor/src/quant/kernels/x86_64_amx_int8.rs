@@ -1,7 +1,8 @@
 //! AMX-INT8 tile kernels on the 24-bit fixed-point activations of
 //! `fixed.rs`, per-channel int8 weights (`x86_64-i8fx24-amx`):
 //!
-//! * [`gemv_fixed`], the decode GEMV for 2–16 activation rows (beams);
+//! * [`gemv_fixed`], the decode GEMV for 2–16 activation rows (beams); up
+//!   to 5 rows share one B tile for all their digits ([`gemv_fused`]);
 //! * [`gemm_fixed`], the prefill GEMM for any number of rows, on
 //!   activations packed once per call by [`pack_fixed`].
 //!
@@ -62,7 +63,7 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use super::fixed::{DIGITS, FixedX, MAX_K, QMAX};
+use super::fixed::{DIGITS, FixedX, MAX_K, QMAX, TileDigits};
 use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, give_back_lines, mask16, take_lines, transpose16};
 use crate::quant::format::Rows;
 
@@ -509,7 +510,8 @@ const FIXED_TILE_ROWS: usize = 16;
 /// `k`), B_d digit `d` of the `m` activation rows in VNNI layout (tile row
 /// `t` holds, for each activation row, the digits of `k = 4t..4t+4`);
 /// `tdpbsud` (signed weights × unsigned digits) for digits 0 and 1,
-/// `tdpbssd` for the signed top digit. The integer sums are the VNNI
+/// `tdpbssd` for the signed top digit; up to `FUSED_MAX_M` rows go to
+/// [`gemv_fused`] instead. The integer sums are the VNNI
 /// kernel's, so the outputs are bit-identical to it; one activation row
 /// (greedy decode), rows that do not fill a group, and `k % 64 != 0` go to
 /// that kernel. Each step prefetches 256 bytes (4 steps) ahead in each of
@@ -536,7 +538,9 @@ pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut 
     super::check_rows(k, w, n);
     // The asm loop runs `k / 64 >= 1` steps (`dec; jnz`): k = 0 never reaches it.
     let b = match xp.tile_digits() {
-        Some(b) if (2..=16).contains(&m) && k >= 64 => b,
+        Some(TileDigits::Fused(b)) if m >= 2 && k >= 64 => return gemv_fused(isa, xp, b, q, s, out),
+
+        Some(TileDigits::Planes(b)) if (2..=16).contains(&m) && k >= 64 => b,
         _ => return super::x86_64_avx512::gemv_fixed(isa.avx512(), xp, w, out),
     };
     let groups = n / FIXED_TILE_ROWS;
@@ -611,6 +615,103 @@ pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut 
         drop(tiles);
     }
     let r0 = groups * FIXED_TILE_ROWS;
+    if r0 < n {
+        let mut rest: Vec<&mut [f32]> = out.iter_mut().map(|o| &mut o[r0..]).collect();
+        let tail = Rows::I8(&q[r0 * k..n * k], &s[r0..n]);
+        super::x86_64_avx512::gemv_fixed(isa.avx512(), xp, tail, &mut rest);
+    }
+}
+
+/// `ldtilecfg` operand of [`gemv_fused`]: tmm0 the accumulator (16 weight
+/// rows × 16 i32 columns), tmm3 the weights A (16 rows × 64 int8), tmm6
+/// the fused digits B (16 rows × 64 bytes).
+fn fused_config() -> TileConfig {
+    TileConfig {
+        palette: 1,
+        start_row: 0,
+        _reserved: [0; 14],
+        colsb: [64, 0, 0, 64, 0, 0, 64, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+        rows: [16, 0, 0, 16, 0, 0, 16, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+    }
+}
+
+/// [`gemv_fixed`] for `2..=FUSED_MAX_M` activation rows (beams) on fused
+/// digit tiles ([`TileDigits::Fused`]): one `tdpbsud` per 16 × 64 weights
+/// and one B load give all `3m` digit sums, and column `3m` gives
+/// `128 · Σ q`, which turns the top digit's `Σ q · (d₂ + 128)` into
+/// `Σ q · d₂`. The per-digit tiles take three products and three B loads
+/// per step, each using only `m` of the 16 columns. Same integers, so the
+/// same bits as the twin (tested).
+///
+/// Measured (an interleaved A/B in one process, GEMV over ~1 GB of distinct
+/// int8 matrices, 5 activation rows, 2 threads, medians of 7 rounds, two
+/// runs): 2560 × 2560 13.4–16.1 GB/s against 12.3–14.7 with per-digit tiles,
+/// 10240 × 2560 17.3–18.1 against 15.5–16.5, 2560 × 10240 19.4–20.8 against
+/// 17.8–20.4. In the same harness, tiles of 8 or 4 weight rows (fewer rows
+/// in flight), two accumulators for even and odd steps, and prefetch
+/// distances of 128 or 512 bytes were slower or no faster. In separate
+/// runs (less reliable here), three groups (48 rows) per step, a sequential
+/// L2 prefetch of the next group, and copying each group to a buffer first
+/// were slower.
+fn gemv_fused(isa: AmxIsa, xp: &FixedX, b: &[u8], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
+    let (m, k) = (out.len(), xp.k());
+    let n = out[0].len();
+    let (steps, groups) = (k / STEP_K, n / GROUP);
+    assert!(m <= super::fixed::FUSED_MAX_M && k.is_multiple_of(STEP_K) && b.len() == 16 * k, "gemv_fused: layout");
+    let mut c = [0i32; GROUP * 16];
+    if groups > 0 {
+        let tiles = Tiles::configure_with(isa, &fused_config());
+        for g in 0..groups {
+            let a = q[g * GROUP * k..].as_ptr();
+            // SAFETY: tiles configured above on this thread. A reads 16 rows
+            // of 64 bytes at stride k from row 16g on, `steps` times (64 ·
+            // steps = k; check_rows gave n >= 16(g+1) rows); B holds `steps`
+            // tiles of 16 rows × 64 bytes (`b.len() == 16k`, asserted), read in
+            // order; C is 16 rows of 64 bytes (= `c`). `steps >= 1` (the
+            // caller sends k >= 64). Prefetches past the matrix do not fault.
+            // The asm touches only its operands, the flags and tmm0..tmm7,
+            // which compiled Rust code never uses.
+            unsafe {
+                asm!(
+                    "tilezero tmm0",
+                    "2:",
+                    "mov {p}, {a}",
+                    ".rept 16",
+                    "prefetcht0 [{p} + 256]",
+                    "add {p}, {sa}",
+                    ".endr",
+                    "tileloadd tmm6, [{b} + {s64}]",
+                    "tileloadd tmm3, [{a} + {sa}]",
+                    "tdpbsud tmm0, tmm3, tmm6",
+                    "add {a}, 64",
+                    "add {b}, 1024",
+                    "dec {n}",
+                    "jnz 2b",
+                    "tilestored [{c} + {s64}], tmm0",
+                    a = inout(reg) a => _,
+                    b = inout(reg) b.as_ptr() => _,
+                    n = inout(reg) steps => _,
+                    c = in(reg) c.as_mut_ptr(),
+                    p = out(reg) _,
+                    sa = in(reg) k,
+                    s64 = in(reg) 64usize,
+                    options(nostack)
+                )
+            };
+            // Column j of weight row r: c[16r + j].
+            for r in 0..GROUP {
+                let row = g * GROUP + r;
+                let t = |j: usize| i64::from(c[16 * r + j]);
+                let offset = t(3 * m);
+                for (i, o) in out.iter_mut().enumerate() {
+                    let dot = t(i) + (t(m + i) << 8) + ((t(2 * m + i) - offset) << 16);
+                    o[row] = xp.finish(i, dot, s[row]);
+                }
+            }
+        }
+        drop(tiles);
+    }
+    let r0 = groups * GROUP;
     if r0 < n {
         let mut rest: Vec<&mut [f32]> = out.iter_mut().map(|o| &mut o[r0..]).collect();
         let tail = Rows::I8(&q[r0 * k..n * k], &s[r0..n]);
