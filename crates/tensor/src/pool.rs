@@ -72,6 +72,11 @@ pub fn physical_cores() -> usize {
     })
 }
 
+/// Idle polls (each a look at the pool's queues and a spin hint, well under
+/// a microsecond) before a [`busy_workers`] poller also yields its core to
+/// the OS between polls.
+const SPIN_POLLS: u32 = 1 << 12;
+
 /// Workers polling in [`busy_workers`] right now.
 static POLLING: AtomicUsize = AtomicUsize::new(0);
 
@@ -123,9 +128,17 @@ pub fn busy_workers<R>(op: impl FnOnce() -> R) -> R {
             }
             BUSY.set(true);
             POLLING.fetch_add(1, Ordering::Relaxed);
+            let mut idle = 0u32;
             while !done.load(Ordering::Acquire) {
-                if !matches!(rayon::yield_now(), Some(rayon::Yield::Executed)) {
+                if matches!(rayon::yield_now(), Some(rayon::Yield::Executed)) {
+                    idle = 0;
+                } else if idle < SPIN_POLLS {
+                    idle += 1;
                     std::hint::spin_loop();
+                } else {
+                    // A long serial stretch (or an oversubscribed machine):
+                    // keep polling, but let the OS run other threads here.
+                    std::thread::yield_now();
                 }
             }
             POLLING.fetch_sub(1, Ordering::Relaxed);
