@@ -39,6 +39,8 @@
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
 
+use std::cell::RefCell;
+
 #[cfg(test)]
 use crate::quant::format::Rows;
 
@@ -101,12 +103,12 @@ pub(crate) enum TileDigits {
     /// is row `i`'s digit `d`, the top one signed (`tdpbssd`).
     Planes([Vec<u8>; DIGITS]),
     /// All three digits of `m <= FUSED_MAX_M` rows in one tile (`[c]`, 16 rows
-    /// of 64 bytes), so one `tdpbsud` per step computes every digit sum:
+    /// of 16 u32 columns), so one `tdpbsud` per step computes every digit sum:
     /// column `d·m + i` is row `i`'s digit `d`, the signed top digit made
     /// unsigned as `d₂ + 128` (`xor 0x80`); column `3m` is the constant 128,
     /// so its sum `128 · Σ q` turns the top column's `Σ q · (d₂ + 128)` back
     /// into `Σ q · d₂`; the other columns are 0.
-    Fused(Vec<u8>),
+    Fused(Vec<u32>),
 }
 
 impl FixedX {
@@ -114,18 +116,10 @@ impl FixedX {
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
         let mut p = Self::quantize(x, m, k)?;
         let kp = p.kp;
-        p.digits = vec![0; m * DIGITS * kp];
+        p.digits = spare_vec(m * DIGITS * kp);
         for i in 0..m {
             let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
-            let mut top_sum = 0;
-            for (j, &q) in p.xq[i * k..(i + 1) * k].iter().enumerate() {
-                planes[j] = q as u8;
-                planes[kp + j] = (q >> 8) as u8;
-                let top = q >> 16; // in [-128, 127]
-                planes[2 * kp + j] = top as i8 as u8;
-                top_sum += top;
-            }
-            p.top_sum[i] = top_sum;
+            p.top_sum[i] = split_digits(&p.xq[i * k..(i + 1) * k], planes, kp);
         }
         Some(p)
     }
@@ -134,29 +128,21 @@ impl FixedX {
     /// packing lays its own out), or `None` as [`FixedX::pack`].
     fn quantize(x: &[f32], m: usize, k: usize) -> Option<Self> {
         let x = &x[..m * k];
-        if k > MAX_K || x.iter().any(|v| !v.is_finite()) {
+        if k > MAX_K || !all_finite(x) {
             return None;
         }
         let mut p = FixedX {
             m,
             k,
             kp: k.next_multiple_of(PAD),
-            xq: vec![0; m * k],
+            xq: spare_vec(m * k),
             digits: Vec::new(),
             scale: vec![0.0; m],
             top_sum: vec![0; m],
             tiles: None,
         };
         for (i, row) in x.chunks_exact(k.max(1)).enumerate().take(m) {
-            let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
-            if max == 0.0 {
-                continue; // s = 0, x_q = 0: the outputs are exactly 0.
-            }
-            let inv = f64::from(QMAX) / f64::from(max);
-            for (q, &v) in p.xq[i * k..(i + 1) * k].iter_mut().zip(row) {
-                *q = round_ties_even(f64::from(v) * inv).clamp(-f64::from(QMAX), f64::from(QMAX)) as i32;
-            }
-            p.scale[i] = f64::from(max) / f64::from(QMAX);
+            p.scale[i] = quantize_row(row, &mut p.xq[i * k..(i + 1) * k]);
         }
         Some(p)
     }
@@ -171,25 +157,19 @@ impl FixedX {
         }
         // Quad q = 16c + t of a digit plane goes to step c, tile row t.
         let tiles = if m <= FUSED_MAX_M {
-            let mut b = vec![0u8; k * 16];
-            for q in 0..k / 4 {
-                let row = &mut b[q * 64..q * 64 + 64];
-                for i in 0..m {
-                    let planes = self.planes(i);
-                    for d in 0..DIGITS {
-                        let col = 4 * (d * m + i);
-                        row[col..col + 4].copy_from_slice(&planes[d * kp + 4 * q..d * kp + 4 * q + 4]);
-                        if d == DIGITS - 1 {
-                            row[col..col + 4].iter_mut().for_each(|v| *v ^= 0x80);
-                        }
-                    }
+            // As u32 columns: one quad of one digit plane each; zeros elsewhere.
+            let mut b: Vec<u32> = spare_vec(k * 4);
+            let mut src = [&[][..]; 3 * FUSED_MAX_M];
+            for i in 0..m {
+                for d in 0..DIGITS {
+                    src[d * m + i] = &self.planes(i)[d * kp..d * kp + k];
                 }
-                row[12 * m..12 * m + 4].fill(128);
             }
+            fuse_digits(&src[..3 * m], &mut b);
             TileDigits::Fused(b)
         } else {
             TileDigits::Planes(core::array::from_fn(|d| {
-                let mut b = vec![0u8; m * k];
+                let mut b: Vec<u8> = spare_vec(m * k);
                 for i in 0..m {
                     let plane = &self.planes(i)[d * kp..d * kp + k];
                     for (q, quad) in plane.chunks_exact(4).enumerate() {
@@ -240,14 +220,182 @@ impl FixedX {
     }
 }
 
-/// `v` rounded to the nearest integer, ties to even, for `|v| <= 2⁵¹`
-/// (here `|v| <= QMAX · (1 + ε)`): adding and removing `1.5 · 2⁵²` leaves
-/// no fraction bits. `f64::round_ties_even` is a libm call on baseline
-/// x86-64 (no SSE4.1 `roundsd`), 1.3 % of decode samples.
-fn round_ties_even(v: f64) -> f64 {
-    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52
-    (v + MAGIC) - MAGIC
+thread_local! {
+    static SPARE_I32: RefCell<Vec<Vec<i32>>> = const { RefCell::new(Vec::new()) };
+    static SPARE_U8: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
+    static SPARE_U32: RefCell<Vec<Vec<u32>>> = const { RefCell::new(Vec::new()) };
 }
+
+/// Buffers [`FixedX`] takes and gives back, so that packing once per
+/// matrix product reuses this thread's memory: fresh allocations of
+/// 100–500 KB went back to the OS when freed and page-faulted again on the
+/// next call.
+trait Spare: Copy + Default + 'static {
+    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<Self>>>>;
+}
+impl Spare for i32 {
+    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<i32>>>> {
+        &SPARE_I32
+    }
+}
+impl Spare for u8 {
+    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<u8>>>> {
+        &SPARE_U8
+    }
+}
+impl Spare for u32 {
+    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<u32>>>> {
+        &SPARE_U32
+    }
+}
+
+/// `len` zeros, in a spare buffer of this thread if there is one.
+fn spare_vec<T: Spare>(len: usize) -> Vec<T> {
+    let mut v = T::spares().with(|s| s.borrow_mut().pop()).unwrap_or_default();
+    v.clear();
+    v.resize(len, T::default());
+    v
+}
+
+/// Keeps `v` for [`spare_vec`] (up to 4 per type and thread).
+fn give_back<T: Spare>(v: Vec<T>) {
+    if v.capacity() > 0 {
+        T::spares().with(|s| {
+            let mut s = s.borrow_mut();
+            if s.len() < 4 {
+                s.push(v);
+            }
+        });
+    }
+}
+
+impl Drop for FixedX {
+    fn drop(&mut self) {
+        give_back(std::mem::take(&mut self.xq));
+        give_back(std::mem::take(&mut self.digits));
+        match self.tiles.take() {
+            Some(TileDigits::Fused(b)) => give_back(b),
+            Some(TileDigits::Planes(b)) => b.into_iter().for_each(give_back),
+            None => {}
+        }
+    }
+}
+
+/// Defines `fn $name` that runs `$body` compiled for AVX-512 where the CPU
+/// has it, else as is. The packing loops below vectorize there (the
+/// crate's baseline is SSE2); the same IEEE and integer operations either
+/// way, so the same results.
+macro_rules! avx512_twin {
+    ($(#[$meta:meta])* fn $name:ident($($a:ident: $t:ty),*) -> $r:ty = $body:ident) => {
+        $(#[$meta])*
+        fn $name($($a: $t),*) -> $r {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+                fn fast($($a: $t),*) -> $r {
+                    $body($($a),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                {
+                    // SAFETY: the features were detected on this CPU.
+                    return unsafe { fast($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
+avx512_twin!(
+    /// Whether every value is finite.
+    fn all_finite(x: &[f32]) -> bool = all_finite_body
+);
+avx512_twin!(
+    /// Rounds `row` to `xq` (24-bit fixed point, see the module docs);
+    /// returns the scale `s`, 0 for an all-zero row (whose `xq` is left 0).
+    fn quantize_row(row: &[f32], xq: &mut [i32]) -> f64 = quantize_row_body
+);
+avx512_twin!(
+    /// Splits `xq` into the digit planes `d₀, d₁, d₂` (each `kp` bytes) of
+    /// `planes`; returns `Σ d₂`.
+    fn split_digits(xq: &[i32], planes: &mut [u8], kp: usize) -> i32 = split_digits_body
+);
+
+avx512_twin!(
+    /// The [`TileDigits::Fused`] rows from the `3m` digit planes `src`
+    /// (digit-major: `src[d·m + i]`), into the zeroed `b`.
+    fn fuse_digits(src: &[&[u8]], b: &mut [u32]) -> () = fuse_digits_body
+);
+
+#[inline(always)]
+fn fuse_digits_body(src: &[&[u8]], b: &mut [u32]) {
+    let cols = src.len();
+    let top = cols / 3 * 2; // columns of d₂ start here
+    for (q, row) in b.chunks_exact_mut(16).enumerate() {
+        for (c, plane) in src.iter().enumerate() {
+            let x = &plane[4 * q..4 * q + 4];
+            let v = u32::from_le_bytes([x[0], x[1], x[2], x[3]]);
+            row[c] = if c >= top { v ^ 0x8080_8080 } else { v };
+        }
+        row[cols] = 0x8080_8080;
+    }
+}
+
+/// Without an early exit, so it vectorizes.
+#[inline(always)]
+fn all_finite_body(x: &[f32]) -> bool {
+    const EXP: u32 = 0x7f80_0000;
+    for c in x.chunks(256) {
+        let mut bad = 0u32;
+        for v in c {
+            bad |= u32::from(v.to_bits() & EXP == EXP);
+        }
+        if bad != 0 {
+            return false;
+        }
+    }
+    true
+}
+
+#[inline(always)]
+fn quantize_row_body(row: &[f32], xq: &mut [i32]) -> f64 {
+    let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+    if max == 0.0 {
+        return 0.0; // s = 0, x_q = 0: the outputs are exactly 0.
+    }
+    let (inv, lim) = (f64::from(QMAX) / f64::from(max), f64::from(QMAX));
+    for (q, &v) in xq.iter_mut().zip(row) {
+        // round_ties_even(clamp(y)) (= clamp(round(y)): the bounds are
+        // integers), read from the low bits of `y + 1.5 · 2⁵²`, whose
+        // addition rounds to an integer: no float-to-int conversion, so
+        // the loop vectorizes.
+        let t = (f64::from(v) * inv).clamp(-lim, lim) + MAGIC;
+        *q = t.to_bits() as u32 as i32;
+    }
+    f64::from(max) / f64::from(QMAX)
+}
+
+#[inline(always)]
+fn split_digits_body(xq: &[i32], planes: &mut [u8], kp: usize) -> i32 {
+    let (d0, rest) = planes.split_at_mut(kp);
+    let (d1, d2) = rest.split_at_mut(kp);
+    let mut top_sum = 0;
+    for (j, &q) in xq.iter().enumerate() {
+        d0[j] = q as u8;
+        d1[j] = (q >> 8) as u8;
+        let top = q >> 16; // in [-128, 127]
+        d2[j] = top as i8 as u8;
+        top_sum += top;
+    }
+    top_sum
+}
+
+/// `1.5 · 2⁵²`: adding it to `|v| < 2⁵¹` rounds `v` to an integer (ties to
+/// even) and leaves it in the low mantissa bits (`f64::round_ties_even` is
+/// a libm call on baseline x86-64, which has no SSE4.1 `roundsd`).
+const MAGIC: f64 = 6_755_399_441_055_744.0;
 
 /// Activations packed by `Kernel::pack_gemv_x`, per weight format.
 pub(crate) enum Packed {
@@ -623,6 +771,36 @@ mod tests {
 
     /// Non-finite activations and over-long rows are not packed (the f32
     /// kernel then propagates NaN / inf); all-zero rows give exact zeros.
+    /// `quantize_row` (both builds of it) against std's `round_ties_even`:
+    /// exact ties, both signs, the ±QMAX ends, and random rows.
+    #[test]
+    fn quantize_row_rounds_ties_to_even() {
+        let q = f64::from(QMAX);
+        let want = |row: &[f32]| -> Vec<i32> {
+            let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+            let inv = q / f64::from(max);
+            row.iter().map(|&v| (f64::from(v) * inv).round_ties_even().clamp(-q, q) as i32).collect()
+        };
+        // max = QMAX, so x · inv = x: halves are exact ties.
+        let mut row: Vec<f32> = vec![QMAX as f32, -(QMAX as f32), 0.5, 1.5, 2.5, -0.5, -1.5, -2.5, 1e6 + 0.5, -3.25];
+        row.extend((0..300).map(|i| i as f32 * 0.5 - 75.0));
+        let mut rng = Rng(3);
+        let random = activations(&mut rng, 1, 1000);
+        for r in [&row[..], &random[..], &[0.0f32; 5][..]] {
+            let mut got = vec![0i32; r.len()];
+            let s = quantize_row(r, &mut got);
+            let mut plain = vec![0i32; r.len()];
+            assert_eq!(quantize_row_body(r, &mut plain), s);
+            if r.iter().all(|&v| v == 0.0) {
+                assert_eq!((s, &got), (0.0, &vec![0; r.len()]));
+                continue;
+            }
+            assert_eq!(got, want(r));
+            assert_eq!(plain, got, "the AVX-512 and baseline builds differ");
+        }
+        assert_eq!(&want(&row)[2..8], &[0, 2, 2, 0, -2, -2]);
+    }
+
     #[test]
     fn pack_refuses_non_finite_and_long_rows() {
         for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {

@@ -653,11 +653,11 @@ fn fused_config() -> TileConfig {
 /// runs (less reliable here), three groups (48 rows) per step, a sequential
 /// L2 prefetch of the next group, and copying each group to a buffer first
 /// were slower.
-fn gemv_fused(isa: AmxIsa, xp: &FixedX, b: &[u8], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
+fn gemv_fused(isa: AmxIsa, xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
     let (m, k) = (out.len(), xp.k());
     let n = out[0].len();
     let (steps, groups) = (k / STEP_K, n / GROUP);
-    assert!(m <= super::fixed::FUSED_MAX_M && k.is_multiple_of(STEP_K) && b.len() == 16 * k, "gemv_fused: layout");
+    assert!(m <= super::fixed::FUSED_MAX_M && k.is_multiple_of(STEP_K) && b.len() == 4 * k, "gemv_fused: layout");
     let mut c = [0i32; GROUP * 16];
     if groups > 0 {
         let tiles = Tiles::configure_with(isa, &fused_config());
@@ -666,7 +666,7 @@ fn gemv_fused(isa: AmxIsa, xp: &FixedX, b: &[u8], q: &[i8], s: &[f32], out: &mut
             // SAFETY: tiles configured above on this thread. A reads 16 rows
             // of 64 bytes at stride k from row 16g on, `steps` times (64 ·
             // steps = k; check_rows gave n >= 16(g+1) rows); B holds `steps`
-            // tiles of 16 rows × 64 bytes (`b.len() == 16k`, asserted), read in
+            // tiles of 16 rows × 64 bytes (`b.len() == 4k` u32, asserted), read in
             // order; C is 16 rows of 64 bytes (= `c`). `steps >= 1` (the
             // caller sends k >= 64). Prefetches past the matrix do not fault.
             // The asm touches only its operands, the flags and tmm0..tmm7,
