@@ -629,7 +629,10 @@ impl KvCache {
                     let mut b = std::mem::take(&mut bufs[0]);
                     b.truncate(len * w);
                     *shared = b;
-                    *bufs = vec![vec![0.0; own]; origin.len()];
+                    // Not `vec![vec![0.0; own]; n]`: its clones copy the first
+                    // buffer's untouched (zero-page) memory, and every later
+                    // write to that buffer takes a copy-on-write fault.
+                    *bufs = (0..origin.len()).map(|_| vec![0.0; own]).collect();
                 }
             }
             self.shared = len;
