@@ -614,7 +614,12 @@ pub(super) fn gemv_fixed(isa: AmxIsa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut 
         }
         drop(tiles);
     }
-    let r0 = groups * FIXED_TILE_ROWS;
+    vnni_tail(isa, xp, q, s, groups * FIXED_TILE_ROWS, out);
+}
+
+/// The weight rows from `r0` on (fewer than a tile group) on the VNNI kernel.
+fn vnni_tail(isa: AmxIsa, xp: &FixedX, q: &[i8], s: &[f32], r0: usize, out: &mut [&mut [f32]]) {
+    let (n, k) = (out[0].len(), xp.k());
     if r0 < n {
         let mut rest: Vec<&mut [f32]> = out.iter_mut().map(|o| &mut o[r0..]).collect();
         let tail = Rows::I8(&q[r0 * k..n * k], &s[r0..n]);
@@ -711,10 +716,5 @@ fn gemv_fused(isa: AmxIsa, xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mu
         }
         drop(tiles);
     }
-    let r0 = groups * GROUP;
-    if r0 < n {
-        let mut rest: Vec<&mut [f32]> = out.iter_mut().map(|o| &mut o[r0..]).collect();
-        let tail = Rows::I8(&q[r0 * k..n * k], &s[r0..n]);
-        super::x86_64_avx512::gemv_fixed(isa.avx512(), xp, tail, &mut rest);
-    }
+    vnni_tail(isa, xp, q, s, groups * GROUP, out);
 }
