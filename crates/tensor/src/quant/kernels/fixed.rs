@@ -41,6 +41,8 @@
 
 use std::cell::RefCell;
 
+use super::{SpareBuf, give_back, take_spare};
+
 #[cfg(test)]
 use crate::quant::format::Rows;
 
@@ -116,7 +118,7 @@ impl FixedX {
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
         let mut p = Self::quantize(x, m, k)?;
         let kp = p.kp;
-        p.digits = spare_vec(m * DIGITS * kp);
+        p.digits = zeroed(&DIGIT_BUF, m * DIGITS * kp);
         for i in 0..m {
             let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
             p.top_sum[i] = split_digits(&p.xq[i * k..(i + 1) * k], planes, kp);
@@ -135,7 +137,7 @@ impl FixedX {
             m,
             k,
             kp: k.next_multiple_of(PAD),
-            xq: spare_vec(m * k),
+            xq: zeroed(&XQ_BUF, m * k),
             digits: Vec::new(),
             scale: vec![0.0; m],
             top_sum: vec![0; m],
@@ -158,7 +160,7 @@ impl FixedX {
         // Quad q = 16c + t of a digit plane goes to step c, tile row t.
         let tiles = if m <= FUSED_MAX_M {
             // As u32 columns: one quad of one digit plane each; zeros elsewhere.
-            let mut b: Vec<u32> = spare_vec(k * 4);
+            let mut b = zeroed(&FUSED_BUF, k * 4);
             let mut src = [&[][..]; 3 * FUSED_MAX_M];
             for i in 0..m {
                 for d in 0..DIGITS {
@@ -169,7 +171,7 @@ impl FixedX {
             TileDigits::Fused(b)
         } else {
             TileDigits::Planes(core::array::from_fn(|d| {
-                let mut b: Vec<u8> = spare_vec(m * k);
+                let mut b = vec![0u8; m * k];
                 for i in 0..m {
                     let plane = &self.planes(i)[d * kp..d * kp + k];
                     for (q, quad) in plane.chunks_exact(4).enumerate() {
@@ -221,62 +223,27 @@ impl FixedX {
 }
 
 thread_local! {
-    static SPARE_I32: RefCell<Vec<Vec<i32>>> = const { RefCell::new(Vec::new()) };
-    static SPARE_U8: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
-    static SPARE_U32: RefCell<Vec<Vec<u32>>> = const { RefCell::new(Vec::new()) };
+    /// Per-thread buffers of [`FixedX`] (see [`SpareBuf`]): `x_q`, the digit
+    /// planes, the fused B tiles.
+    static XQ_BUF: RefCell<Vec<i32>> = const { RefCell::new(Vec::new()) };
+    static DIGIT_BUF: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
+    static FUSED_BUF: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Buffers [`FixedX`] takes and gives back, so that packing once per
-/// matrix product reuses this thread's memory: fresh allocations of
-/// 100–500 KB went back to the OS when freed and page-faulted again on the
-/// next call.
-trait Spare: Copy + Default + 'static {
-    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<Self>>>>;
-}
-impl Spare for i32 {
-    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<i32>>>> {
-        &SPARE_I32
-    }
-}
-impl Spare for u8 {
-    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<u8>>>> {
-        &SPARE_U8
-    }
-}
-impl Spare for u32 {
-    fn spares() -> &'static std::thread::LocalKey<RefCell<Vec<Vec<u32>>>> {
-        &SPARE_U32
-    }
-}
-
-/// `len` zeros, in a spare buffer of this thread if there is one.
-fn spare_vec<T: Spare>(len: usize) -> Vec<T> {
-    let mut v = T::spares().with(|s| s.borrow_mut().pop()).unwrap_or_default();
+/// `len` zeros in `buf`'s spare vector (a fresh one if it is busy).
+fn zeroed<T: Copy + Default + 'static>(buf: &'static SpareBuf<T>, len: usize) -> Vec<T> {
+    let mut v = take_spare(buf);
     v.clear();
     v.resize(len, T::default());
     v
 }
 
-/// Keeps `v` for [`spare_vec`] (up to 4 per type and thread).
-fn give_back<T: Spare>(v: Vec<T>) {
-    if v.capacity() > 0 {
-        T::spares().with(|s| {
-            let mut s = s.borrow_mut();
-            if s.len() < 4 {
-                s.push(v);
-            }
-        });
-    }
-}
-
 impl Drop for FixedX {
     fn drop(&mut self) {
-        give_back(std::mem::take(&mut self.xq));
-        give_back(std::mem::take(&mut self.digits));
-        match self.tiles.take() {
-            Some(TileDigits::Fused(b)) => give_back(b),
-            Some(TileDigits::Planes(b)) => b.into_iter().for_each(give_back),
-            None => {}
+        give_back(&XQ_BUF, std::mem::take(&mut self.xq));
+        give_back(&DIGIT_BUF, std::mem::take(&mut self.digits));
+        if let Some(TileDigits::Fused(b)) = self.tiles.take() {
+            give_back(&FUSED_BUF, b);
         }
     }
 }

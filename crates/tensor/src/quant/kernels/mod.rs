@@ -35,6 +35,29 @@ use std::sync::OnceLock;
 
 use crate::quant::format::{QuantError, QuantScheme, Rows};
 
+/// A per-thread packing buffer: taken for one call's packed operands and
+/// handed back when they are dropped, so calls reuse its pages (fresh
+/// allocations of a few hundred KB go back to the OS when freed and
+/// page-fault again on the next call).
+pub(crate) type SpareBuf<T> = std::thread::LocalKey<std::cell::RefCell<Vec<T>>>;
+
+/// Takes `buf`'s vector (empty if it is busy).
+pub(crate) fn take_spare<T: 'static>(buf: &'static SpareBuf<T>) -> Vec<T> {
+    buf.with(|b| b.try_borrow_mut().map(|mut b| std::mem::take(&mut *b)).unwrap_or_default())
+}
+
+/// Hands `v` back to `buf` for the next call (skipped if busy, or if `buf`
+/// already holds a larger one).
+pub(crate) fn give_back<T: 'static>(buf: &'static SpareBuf<T>, v: Vec<T>) {
+    buf.with(|b| {
+        if let Ok(mut b) = b.try_borrow_mut()
+            && b.capacity() < v.capacity()
+        {
+            *b = v;
+        }
+    });
+}
+
 pub(crate) mod fixed;
 pub(crate) mod scalar;
 #[cfg(target_arch = "x86_64")]

@@ -78,6 +78,7 @@ use std::sync::OnceLock;
 use rayon::prelude::*;
 
 use super::x86_64_avx512::Avx512Isa;
+use super::{give_back, take_spare};
 use crate::quant::format::Rows;
 
 /// Proof that the CPU supports AMX-TILE, AMX-BF16, AVX512-BF16 and the
@@ -275,30 +276,9 @@ thread_local! {
     static ACC: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
 }
 
-/// A per-thread packing buffer: taken for one call's packed activations
-/// and handed back when they are dropped, so calls reuse its pages.
-pub(super) type LineBuf = std::thread::LocalKey<RefCell<Vec<Line>>>;
-
-/// Takes `buf`'s vector (empty if it is busy).
-pub(super) fn take_lines(buf: &'static LineBuf) -> Vec<Line> {
-    buf.with(|b| b.try_borrow_mut().map(|mut b| std::mem::take(&mut *b)).unwrap_or_default())
-}
-
-/// Hands `lines` back to `buf` for the next call (skipped if busy, or if
-/// `buf` already holds a larger one).
-pub(super) fn give_back_lines(buf: &'static LineBuf, lines: Vec<Line>) {
-    buf.with(|b| {
-        if let Ok(mut b) = b.try_borrow_mut()
-            && b.capacity() < lines.capacity()
-        {
-            *b = lines;
-        }
-    });
-}
-
 impl Drop for PackedX {
     fn drop(&mut self) {
-        give_back_lines(&XBUF, std::mem::take(&mut self.lines));
+        give_back(&XBUF, std::mem::take(&mut self.lines));
     }
 }
 
@@ -311,7 +291,7 @@ pub(super) fn pack_x(isa: AmxIsa, x: &[f32], m: usize, k: usize) -> PackedX {
     assert_eq!(x.len(), m * k, "amx pack_x: x has {} values, shape [{m}, {k}]", x.len());
     let (mbs, kbs) = (m.div_ceil(TILE_ROWS), k.div_ceil(TILE_K));
     let per_block = kbs * 2 * TILE_ROWS;
-    let mut lines = take_lines(&XBUF);
+    let mut lines = take_spare(&XBUF);
     // Every line is overwritten below (padding rows and k values as zeros).
     lines.resize(mbs * per_block, ZERO_LINE);
     lines.truncate(mbs * per_block);

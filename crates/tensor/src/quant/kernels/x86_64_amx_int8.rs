@@ -64,7 +64,8 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::fixed::{DIGITS, FixedX, MAX_K, QMAX, TileDigits};
-use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, give_back_lines, mask16, take_lines, transpose16};
+use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, mask16, transpose16};
+use super::{give_back, take_spare};
 use crate::quant::format::Rows;
 
 /// Weight rows per A tile, activation rows per B tile.
@@ -118,7 +119,7 @@ thread_local! {
 
 impl Drop for FixedTiles {
     fn drop(&mut self) {
-        give_back_lines(&TBUF, std::mem::take(&mut self.lines));
+        give_back(&TBUF, std::mem::take(&mut self.lines));
     }
 }
 
@@ -136,7 +137,7 @@ pub(crate) fn pack_fixed(isa: AmxIsa, x: &[f32], m: usize, k: usize) -> Option<F
     }
     let (chunks, steps) = (m.div_ceil(GROUP), k / STEP_K);
     let per_chunk = steps * STEP_LINES;
-    let mut lines = take_lines(&TBUF);
+    let mut lines = take_spare(&TBUF);
     // Every line is overwritten below (padding rows as zeros).
     lines.resize(chunks * per_chunk, ZERO_LINE);
     lines.truncate(chunks * per_chunk);
