@@ -379,10 +379,11 @@ pub(crate) enum Packed {
 /// per step and unpacks the low nibbles (the first 16 weights of each
 /// block) and the high nibbles (the last 16). So each digit plane holds,
 /// per step, the digits of those 64 "low" weights, then of the 64 "high"
-/// ones. The nibbles are `u = q + 8`: digits 0 and 1 (unsigned) are
-/// multiplied with `q` (`u − 8`, signed), the signed top digit with `u`
-/// itself, and `8 · Σ d₂` is subtracted per 32-bit lane (eight weights):
-/// the correction plane, 16 i32 per step. Each block's sum
+/// ones. Every digit is multiplied with the nibble itself, `u = q + 8`
+/// (`0..=15`: the signed operand of `vpdpbusd` for digits 0 and 1, the
+/// unsigned one for the signed top digit), so each 32-bit lane (eight
+/// weights) sums `Σ u · x_q`, and `8 · Σ x_q` over those weights is
+/// subtracted once: the correction plane, 16 i32 per step. Each block's sum
 /// `D_b = Σ_{j in b} q_j · x_q[j]` is then exact (`|D_b| < 2³¹`); see
 /// [`gemv_i4g`] for how the blocks are scaled and added.
 pub(crate) struct FixedI4 {
@@ -391,7 +392,7 @@ pub(crate) struct FixedI4 {
     steps: usize,
     /// Per row, [`DIGITS`] planes of `128 · steps` bytes.
     planes: Vec<u8>,
-    /// Per row, `16 · steps` lane corrections `8 · Σ d₂`.
+    /// Per row, `16 · steps` lane corrections `8 · Σ x_q`.
     corr: Vec<i32>,
 }
 
@@ -423,7 +424,7 @@ impl FixedI4 {
                 pl[2 * 128 * steps + pos] = (q >> 16) as i8 as u8;
                 // Lane of the step: 4 consecutive bytes of the low or high half.
                 let lane = (pos % 64) / 4;
-                cr[(pos / 128) * 16 + lane] += 8 * (q >> 16);
+                cr[(pos / 128) * 16 + lane] += 8 * q;
             }
         }
         Some(FixedI4 { x: fx, steps, planes, corr })

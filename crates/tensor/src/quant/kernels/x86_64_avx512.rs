@@ -926,46 +926,45 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
     }
 }
 
-/// One int4 (group 32) weight row against one fixed-point activation row
-/// (`fixed::FixedI4`): the four f64 partial sums of `fixed::gemv_i4g`.
+/// Two int4 (group 32) weight rows against one fixed-point activation row
+/// (`fixed::FixedI4`): per row, the four f64 partial sums of
+/// `fixed::gemv_i4g`. The rows share every digit-plane load and one
+/// block-sum reduction; each row's lanes see exactly the operations of the
+/// twin, so a row's result does not depend on its partner (a lone last row
+/// is passed as both). Each row is prefetched twice as far ahead as a lone
+/// row would be: the pair consumes two rows per step.
+///
+/// Against one row per call (and `q = u − 8` unpacked for the low digits),
+/// OPT-2.7B int4-g32 decode shapes, 2 threads: cache-warm (criterion)
+/// 2560² 11.4 → 17.5 GiB/s, 10240×2560 13.6 → 21.3, 2560×10240 13.5 →
+/// 16.4; streaming 530 MB of weights from DRAM, interleaved in one process,
+/// medians of 20 per run: +2 to +15 % in nine runs (10.7–17.0 GB/s
+/// against 9.8–16.6 on this noisy machine).
 ///
 /// # Safety
-/// `w..w+k/2` and the 4 f16 scales per step at `s..s+k/32` readable; the
-/// planes (`DIGITS · 128 · steps` bytes) and corrections (`16 · steps`)
-/// of `xp`'s row; `k % 32 == 0`; AVX-512 F/BW/VL and VNNI present.
+/// For both rows, `w[r]..w[r]+k/2` and the f16 scales `s[r]..s[r]+k/32`
+/// readable; the planes (`DIGITS · 128 · steps` bytes) and corrections
+/// (`16 · steps`) of `xp`'s row; `k % 32 == 0`; AVX-512 F/BW/VL and VNNI
+/// present.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
 #[inline]
-unsafe fn dot_row_i4g_vnni(
+unsafe fn dot_row_pair_i4g_vnni(
     planes: *const u8,
     corr: *const i32,
     steps: usize,
     k: usize,
-    w: *const u8,
-    s: *const u16,
-) -> [f64; 4] {
+    w: [*const u8; 2],
+    s: [*const u16; 2],
+) -> [[f64; 4]; 2] {
     let low = _mm512_set1_epi8(0x0F);
-    let eight = _mm512_set1_epi8(8);
-    let gather = _mm512_setr_epi32(0, 4, 8, 12, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0);
+    // After the pair reduction, lane 4L holds block L's sum of row 0 and
+    // lane 4L + 1 that of row 1.
+    let gather = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 0, 0, 0, 0, 0, 0, 0, 0);
     let plane = 128 * steps;
     let (bytes, blocks) = (k / 2, k / 32);
-    let ahead = w.wrapping_add(VNNI_PF_BYTES);
-    let ahead2 = w.wrapping_add(VNNI_PF_L2_BYTES);
-    let mut acc = _mm256_setzero_pd();
+    let mut acc = _mm512_setzero_pd();
     for st in 0..steps {
         let (o, nb) = (st * 64, (blocks - 4 * st).min(4));
-        // SAFETY: bytes o..o+64 of the row, or only those below k/2 (mask).
-        let b = unsafe {
-            if o + 64 <= bytes {
-                _mm512_loadu_si512(w.add(o).cast())
-            } else {
-                _mm512_maskz_loadu_epi8(u64::MAX >> (64 - (bytes - o)), w.add(o).cast())
-            }
-        };
-        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(o).cast());
-        _mm_prefetch::<_MM_HINT_T1>(ahead2.wrapping_add(o).cast());
-        let ulo = _mm512_and_si512(b, low);
-        let uhi = _mm512_and_si512(_mm512_srli_epi16::<4>(b), low);
-        let (qlo, qhi) = (_mm512_sub_epi8(ulo, eight), _mm512_sub_epi8(uhi, eight));
         // SAFETY: step st's 128 bytes of each plane and 16 corrections exist.
         let (d0l, d0h, d1l, d1h, d2l, d2h, cr) = unsafe {
             let p = planes.add(st * 128);
@@ -979,27 +978,48 @@ unsafe fn dot_row_i4g_vnni(
                 _mm512_loadu_si512(corr.add(st * 16).cast()),
             )
         };
-        let z = _mm512_setzero_si512();
-        let a0 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d0l, qlo), d0h, qhi);
-        let a1 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d1l, qlo), d1h, qhi);
-        let a2 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, ulo, d2l), uhi, d2h);
-        // Per lane Σ q · x_q over its 8 weights (exact, |.| < 2²⁹).
-        let c = _mm512_add_epi32(
-            _mm512_add_epi32(a0, _mm512_slli_epi32::<8>(a1)),
-            _mm512_slli_epi32::<16>(_mm512_sub_epi32(a2, cr)),
-        );
-        // Block sums: the 4 lanes of each 128-bit lane (one 32-weight block).
-        let t = _mm512_add_epi32(c, _mm512_shuffle_epi32::<0b10_11_00_01>(c));
+        let mut c = [_mm512_setzero_si512(); 2];
+        for (c, &w) in c.iter_mut().zip(&w) {
+            // SAFETY: bytes o..o+64 of the row, or only those below k/2 (mask).
+            let b = unsafe {
+                if o + 64 <= bytes {
+                    _mm512_loadu_si512(w.add(o).cast())
+                } else {
+                    _mm512_maskz_loadu_epi8(u64::MAX >> (64 - (bytes - o)), w.add(o).cast())
+                }
+            };
+            _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(2 * VNNI_PF_BYTES + o).cast());
+            _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(2 * VNNI_PF_L2_BYTES + o).cast());
+            let ulo = _mm512_and_si512(b, low);
+            let uhi = _mm512_and_si512(_mm512_srli_epi16::<4>(b), low);
+            let z = _mm512_setzero_si512();
+            let a0 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d0l, ulo), d0h, uhi);
+            let a1 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d1l, ulo), d1h, uhi);
+            let a2 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, ulo, d2l), uhi, d2h);
+            // Per lane Σ u · x_q (|.| < 2³⁰) minus 8 · Σ x_q: Σ q · x_q over
+            // its 8 weights, exact (|.| < 2²⁹).
+            let ux = _mm512_add_epi32(_mm512_add_epi32(a0, _mm512_slli_epi32::<8>(a1)), _mm512_slli_epi32::<16>(a2));
+            *c = _mm512_sub_epi32(ux, cr);
+        }
+        // Block sums (the 4 lanes of each 128-bit lane) of both rows at
+        // once: [a0+a2, b0+b2, a1+a3, b1+b3], then + its halves swapped.
+        let t = _mm512_add_epi32(_mm512_unpacklo_epi32(c[0], c[1]), _mm512_unpackhi_epi32(c[0], c[1]));
         let t = _mm512_add_epi32(t, _mm512_shuffle_epi32::<0b01_00_11_10>(t));
-        let d = _mm256_cvtepi32_pd(_mm512_castsi512_si128(_mm512_permutexvar_epi32(gather, t)));
-        // SAFETY: the nb <= 4 scales of this step's blocks (masked load).
-        let sc = unsafe { _mm_maskz_loadu_epi16((1u8 << nb) - 1, s.add(4 * st).cast()) };
-        acc = _mm256_fmadd_pd(d, _mm256_cvtps_pd(_mm_cvtph_ps(sc)), acc);
+        let d = _mm512_cvtepi32_pd(_mm512_castsi512_si256(_mm512_permutexvar_epi32(gather, t)));
+        // SAFETY: the nb <= 4 scales of this step's blocks (masked loads).
+        let sc = unsafe {
+            let m = (1u8 << nb) - 1;
+            _mm_unpacklo_epi64(
+                _mm_maskz_loadu_epi16(m, s[0].add(4 * st).cast()),
+                _mm_maskz_loadu_epi16(m, s[1].add(4 * st).cast()),
+            )
+        };
+        acc = _mm512_fmadd_pd(d, _mm512_cvtps_pd(_mm256_cvtph_ps(sc)), acc);
     }
-    let mut out = [0.0f64; 4];
-    // SAFETY: 4 f64 of stack.
-    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), acc) };
-    out
+    let mut out = [0.0f64; 8];
+    // SAFETY: 8 f64 of stack.
+    unsafe { _mm512_storeu_pd(out.as_mut_ptr(), acc) };
+    [[out[0], out[1], out[2], out[3]], [out[4], out[5], out[6], out[7]]]
 }
 
 /// `out[i][r] = W[r] · x_i` for int4 rows with group 32 and the
@@ -1016,22 +1036,28 @@ pub(super) fn gemv_fixed_i4(isa: Avx512Isa, xp: &FixedI4, w: Rows<'_>, out: &mut
     let n = out.first().map_or(0, |o| o.len());
     assert!(out.iter().all(|o| o.len() == n), "gemv_fixed_i4: output rows differ in length");
     super::check_rows(k, w, n);
+    let (row, scales) = (|r: usize| q[r * k / 2..].as_ptr(), |r: usize| s[r * (k / 32)..].as_ptr());
     for (i, o) in out.iter_mut().enumerate() {
         let (planes, corr) = (xp.planes(i), xp.corr(i));
-        for (r, v) in o.iter_mut().enumerate() {
-            // SAFETY: `check_rows` gave row r its k/2 bytes and k/32 scales;
-            // planes and corrections are row i's (FixedI4); VNNI checked.
+        for (p, v) in o.chunks_mut(2).enumerate() {
+            // A lone last row is its own partner.
+            let (r0, r1) = (2 * p, 2 * p + v.len() - 1);
+            // SAFETY: `check_rows` passed, so rows r0, r1 < n and their
+            // scales exist; planes and corrections are row i's (FixedI4);
+            // VNNI checked.
             let acc = unsafe {
-                dot_row_i4g_vnni(
+                dot_row_pair_i4g_vnni(
                     planes.as_ptr(),
                     corr.as_ptr(),
                     xp.steps(),
                     k,
-                    q.as_ptr().add(r * k / 2),
-                    s.as_ptr().add(r * (k / 32)),
+                    [row(r0), row(r1)],
+                    [scales(r0), scales(r1)],
                 )
             };
-            *v = xp.finish(i, acc);
+            for (v, a) in v.iter_mut().zip(acc) {
+                *v = xp.finish(i, a);
+            }
         }
     }
 }
