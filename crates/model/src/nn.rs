@@ -134,6 +134,36 @@ impl Linear {
         let bias = self.bias.as_ref().map(Buffer::as_slice);
         self.weight.matmul(x, m, self.n_in, bias, self.n_out, y);
     }
+
+    /// `ys[j][m, n_j] = x · W_jᵀ + b_j` for layers that read the same `x`
+    /// (q, k and v): packed weights go through [`quant::matmul_q_shared`]
+    /// (one pass for decode), f32 ones one by one. The same outputs as
+    /// [`Linear::forward_into`] on each.
+    ///
+    /// # Panics
+    /// If `layers` and `ys` differ in length, or as [`Linear::forward_into`].
+    pub fn forward_shared(layers: &[&Linear], x: &[f32], m: usize, ys: &mut [&mut [f32]]) {
+        assert_eq!(layers.len(), ys.len(), "forward_shared: {} layers, {} outputs", layers.len(), ys.len());
+        let views: Option<Vec<QMatrix<'_>>> = layers.iter().map(|l| l.weight.view(l.n_out, l.n_in)).collect();
+        let Some(views) = views else {
+            for (l, y) in layers.iter().zip(ys.iter_mut()) {
+                l.forward_into(x, m, y);
+            }
+            return;
+        };
+        let k = layers.first().map_or(0, |l| l.n_in);
+        let mut products: Vec<quant::QProduct<'_, '_>> = views
+            .iter()
+            .zip(layers)
+            .zip(ys.iter_mut())
+            .map(|((w, l), y)| quant::QProduct {
+                w,
+                bias: l.bias.as_ref().map(Buffer::as_slice),
+                out: &mut y[..m * l.n_out],
+            })
+            .collect();
+        quant::matmul_q_shared(&x[..m * k], m, &mut products);
+    }
 }
 
 /// `torch.nn.LayerNorm(d, eps)`, optionally without affine parameters.

@@ -416,7 +416,7 @@ impl OptModel {
         }
         let scaling = (hd as f32).powf(-0.5);
         let mut q = vec![0.0; rows * h];
-        let mut kv = vec![0.0; rows * h];
+        let (mut keys, mut values) = (vec![0.0; rows * h], vec![0.0; rows * h]);
         let mut ctx = vec![0.0; rows * h];
         let mut tmp = vec![0.0; rows * h];
         let mut ffn = vec![0.0; rows * c.ffn_dim];
@@ -429,14 +429,18 @@ impl OptModel {
             if c.do_layer_norm_before {
                 layer.self_attn_layer_norm.forward(&mut a);
             }
-            layer.q_proj.forward_into(&a, rows, &mut q);
+            // One pass over q, k and v for decode (they read the same `a`).
+            Linear::forward_shared(
+                &[&layer.q_proj, &layer.k_proj, &layer.v_proj],
+                &a,
+                rows,
+                &mut [&mut q, &mut keys, &mut values],
+            );
             q.iter_mut().for_each(|v| *v *= scaling); // HF scales q before q·kᵀ
             let lc = &mut cache.layers[li];
-            layer.k_proj.forward_into(&a, rows, &mut kv);
             let at = past - cache.shared;
-            lc.write_k(&kv, t, at, h);
-            layer.v_proj.forward_into(&a, rows, &mut kv);
-            lc.write_v(&kv, t, at, h);
+            lc.write_k(&keys, t, at, h);
+            lc.write_v(&values, t, at, h);
             if t == 1 && b > 1 {
                 // Beam step: every beam's query over the shared prompt once, then its own keys.
                 let shared = cache.seq(li, 0, past + 1).0;

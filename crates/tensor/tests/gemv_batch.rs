@@ -12,7 +12,10 @@
 //! AMX-INT8 every int8 m runs in fixed point (VNNI for one row, tiles for
 //! more: the same exact integers).
 
-use avblip_tensor::quant::{GEMV_MAX_M, Kernel, QMatrix, QuantScheme, available_kernels, matmul_q_with};
+use avblip_tensor::ThreadPool;
+use avblip_tensor::quant::{
+    GEMV_MAX_M, Kernel, QMatrix, QProduct, QuantScheme, available_kernels, matmul_q_shared_with, matmul_q_with,
+};
 
 /// xorshift64* values in [-1, 1).
 fn values(seed: u64, len: usize) -> Vec<f32> {
@@ -138,4 +141,69 @@ fn int8_prefill_rows_equal_decode_rows() {
     if checked == 0 {
         eprintln!("int8_prefill_rows_equal_decode_rows: skipped, no AMX-INT8 fixed-point prefill on this host");
     }
+}
+
+/// `matmul_q_shared` (one packing of `x` and one parallel pass over the
+/// column blocks of several matrices, as for q, k and v) gives, bit for
+/// bit, the outputs of separate `matmul_q` calls, on 1 and 2 threads; also
+/// where it falls back to separate calls (prefill sizes, mixed schemes).
+#[test]
+fn shared_pass_equals_separate_products() {
+    let schemes = [QuantScheme::F32, QuantScheme::F16, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }];
+    let pools = [ThreadPool::new(1).expect("pool"), ThreadPool::new(2).expect("pool")];
+    let (ns, k) = ([37usize, 70, 9], 320usize);
+    let mut checked = 0;
+    for kind in available_kernels() {
+        let kernel = Kernel::new(kind).expect("available");
+        for (si, scheme) in schemes.into_iter().enumerate() {
+            // The second set's last matrix has another scheme (the fallback).
+            let other = if scheme == QuantScheme::F32 { QuantScheme::Int8 { group: 0 } } else { QuantScheme::F32 };
+            for set_schemes in [[scheme, scheme, scheme], [scheme, scheme, other]] {
+                let ws: Vec<QMatrix<'static>> = ns
+                    .iter()
+                    .zip(set_schemes)
+                    .enumerate()
+                    .map(|(j, (&n, sc))| {
+                        QMatrix::quantize(&values((600 + si * 10 + j) as u64, n * k), n, k, sc).unwrap()
+                    })
+                    .collect();
+                let biases: Vec<Vec<f32>> = ns.iter().enumerate().map(|(j, &n)| values(700 + j as u64, n)).collect();
+                // The first matrix has no bias.
+                let bias = |j: usize| (j > 0).then(|| &biases[j][..]);
+                for m in [1usize, 2, 5, GEMV_MAX_M, GEMV_MAX_M + 3] {
+                    let x = values((800 + m) as u64, m * k);
+                    let want: Vec<Vec<f32>> = ws
+                        .iter()
+                        .enumerate()
+                        .map(|(j, w)| {
+                            let mut y = vec![0.0; m * w.n()];
+                            matmul_q_with(kernel, &x, w, bias(j), &mut y, m);
+                            y
+                        })
+                        .collect();
+                    for (threads, pool) in [1, 2].iter().zip(&pools) {
+                        let mut got: Vec<Vec<f32>> = ws.iter().map(|w| vec![f32::NAN; m * w.n()]).collect();
+                        let mut products: Vec<QProduct<'_, '_>> = got
+                            .iter_mut()
+                            .enumerate()
+                            .map(|(j, y)| QProduct { w: &ws[j], bias: bias(j), out: y })
+                            .collect();
+                        pool.install(|| matmul_q_shared_with(kernel, &x, m, &mut products));
+                        for (j, (g, w)) in got.iter().zip(&want).enumerate() {
+                            assert!(
+                                g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
+                                "{} {:?} m={m} matrix {j} (n = {}), {threads} threads: shared pass differs",
+                                kernel.decode_name(scheme),
+                                set_schemes,
+                                ns[j]
+                            );
+                        }
+                        checked += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert!(checked > 0);
+    println!("{checked} shared passes checked bit for bit");
 }

@@ -4,7 +4,9 @@
 //!   each weight row once per task and dots it with every row of `x`
 //!   (a task's rows stay in L2 across the `m` passes). Per-channel int8 on
 //!   AVX-512 VNNI packs `x` once per call as 24-bit fixed point and runs
-//!   integer dot products (`kernels/fixed.rs`).
+//!   integer dot products (`kernels/fixed.rs`). [`matmul_q_shared`] runs
+//!   several matrices on the same `x` (q, k, v) as one packing and one
+//!   parallel pass.
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -87,23 +89,11 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
         }
         return;
     }
-    let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
     if m <= GEMV_MAX_M {
-        let rows = gemv_task_rows(w, m);
-        let xp = kernel.pack_gemv_x(w.scheme(), x, m, k);
-        out_mat.par_col_chunks_mut(rows).enumerate().for_each(|(c, o)| {
-            let (r0, nr) = (c * rows, o.ncols());
-            let mut rows: Vec<&mut [f32]> =
-                o.row_iter_mut().map(|r| r.try_as_row_major_mut().expect("row-major").as_slice_mut()).collect();
-            match &xp {
-                Some(xp) => kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), &mut rows),
-                None => kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut rows),
-            }
-            for o_i in rows {
-                add_bias(o_i, bias, r0);
-            }
-        });
-    } else if let Some(xt) = kernel.pack_tile_x(w.scheme(), x, m, k) {
+        return gemv_products(kernel, x, m, k, &mut [QProduct { w, bias, out }]);
+    }
+    let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
+    if let Some(xt) = kernel.pack_tile_x(w.scheme(), x, m, k) {
         let panel = tile_panel(n);
         out_mat.par_col_chunks_mut(panel).enumerate().for_each(|(c, o)| {
             let (r0, nr) = (c * panel, o.ncols());
@@ -132,6 +122,93 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
             }
         });
     }
+}
+
+/// One product of [`matmul_q_shared`]: `out[m, n] = x · wᵀ (+ bias[n])`.
+pub struct QProduct<'a, 'w> {
+    /// The weights `[n, k]`.
+    pub w: &'a QMatrix<'w>,
+    /// Added to every output row.
+    pub bias: Option<&'a [f32]>,
+    /// `[m, n]`, row-major.
+    pub out: &'a mut [f32],
+}
+
+/// [`matmul_q`] for several matrices that multiply the same `x` (an
+/// attention block's q, k and v projections): with one kernel selection
+/// and, for decode (`m <= GEMV_MAX_M`) when every matrix has the same
+/// scheme, one packing of `x` and one parallel pass over all of their
+/// column blocks, so the two cores wait for each other once instead of
+/// once per matrix. Each block is the one [`matmul_q`] would run (its size
+/// depends on its own matrix only), so the outputs are bit for bit those
+/// of separate [`matmul_q`] calls. Otherwise the products run one by one.
+///
+/// # Panics
+/// If the matrices differ in `k`, or as [`matmul_q`] for any product.
+pub fn matmul_q_shared(x: &[f32], m: usize, products: &mut [QProduct<'_, '_>]) {
+    let kernel = selected_kernel().unwrap_or_else(|e| panic!("{e}"));
+    matmul_q_shared_with(kernel, x, m, products)
+}
+
+/// [`matmul_q_shared`] with an explicit kernel (for tests and benchmarks).
+///
+/// # Panics
+/// As [`matmul_q_shared`].
+pub fn matmul_q_shared_with(kernel: Kernel, x: &[f32], m: usize, products: &mut [QProduct<'_, '_>]) {
+    let Some(first) = products.first() else { return };
+    let (k, scheme) = (first.w.k(), first.w.scheme());
+    for p in products.iter() {
+        assert_eq!(p.w.k(), k, "matmul_q_shared: matrices with k = {k} and {}", p.w.k());
+    }
+    let shared = m > 0 && k > 0 && m <= GEMV_MAX_M && products.iter().all(|p| p.w.scheme() == scheme);
+    if !shared {
+        for p in products {
+            matmul_q_with(kernel, x, p.w, p.bias, p.out, m);
+        }
+        return;
+    }
+    assert_eq!(x.len(), m * k, "matmul_q: x has {} values, shape [{m}, {k}]", x.len());
+    for p in products.iter() {
+        let n = p.w.n();
+        assert_eq!(p.out.len(), m * n, "matmul_q: out has {} values, shape [{m}, {n}]", p.out.len());
+        if let Some(b) = p.bias {
+            assert_eq!(b.len(), n, "matmul_q: bias has {} values, n = {n}", b.len());
+        }
+    }
+    gemv_products(kernel, x, m, k, products);
+}
+
+/// The decode GEMV of every product (all with `x`'s `k > 0` and one
+/// scheme; shapes checked, `1 <= m <= GEMV_MAX_M`): `x` packed once, then
+/// one parallel pass over the column blocks of all products.
+fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) {
+    let xp = kernel.pack_gemv_x(products[0].w.scheme(), x, m, k);
+    let specs: Vec<(&QMatrix<'_>, Option<&[f32]>)> = products.iter().map(|p| (p.w, p.bias)).collect();
+    // Per product, its column blocks: (product, first channel, the block's m output rows).
+    let mut tasks = Vec::new();
+    for (j, p) in products.iter_mut().enumerate() {
+        let n = p.w.n();
+        if n == 0 {
+            continue;
+        }
+        let rows = gemv_task_rows(p.w, m);
+        let mut per_row: Vec<_> = p.out.chunks_exact_mut(n).map(|r| r.chunks_mut(rows)).collect();
+        for c in 0..n.div_ceil(rows) {
+            let block: Vec<&mut [f32]> = per_row.iter_mut().map(|r| r.next().expect("one chunk per block")).collect();
+            tasks.push((j, c * rows, block));
+        }
+    }
+    tasks.into_par_iter().for_each(|(j, r0, mut block)| {
+        let (w, bias) = specs[j];
+        let nr = block[0].len();
+        match &xp {
+            Some(xp) => kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), &mut block),
+            None => kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut block),
+        }
+        for o_i in block {
+            add_bias(o_i, bias, r0);
+        }
+    });
 }
 
 /// Output channels per decode task for `m` activation rows: a function of

@@ -33,4 +33,6 @@ mod matmul;
 
 pub use format::{QMatrix, QuantError, QuantScheme};
 pub use kernels::{Kernel, KernelKind, available_kernels, choose_kernel, selected_kernel};
-pub use matmul::{GEMM_PANEL, GEMV_MAX_M, TILE_PANEL, matmul_q, matmul_q_with};
+pub use matmul::{
+    GEMM_PANEL, GEMV_MAX_M, QProduct, TILE_PANEL, matmul_q, matmul_q_shared, matmul_q_shared_with, matmul_q_with,
+};
