@@ -696,8 +696,8 @@ mod tests {
         let scheme = QuantScheme::Int4 { group: 32 };
         let mut rng = Rng(0x1417);
         let mut cases = 0;
-        for k in [32usize, 64, 96, 128, 160, 2560, 2592] {
-            for n in [1usize, 3, 17] {
+        for k in [32usize, 64, 96, 128, 160, 384, 2560, 2592] {
+            for n in [1usize, 3, 17, 35] {
                 let w = rng.vec(n * k);
                 let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
                 let wf = q.to_f32();
@@ -723,8 +723,11 @@ mod tests {
                         if !name.contains("fx24") {
                             continue;
                         }
-                        assert_eq!(kernel.pack_gemv_x(scheme, &x, m, k).is_some(), m <= MAX_M_I4, "{name} m={m}");
-                        let xk = Packed::I4(FixedI4::pack(&x, m, k).unwrap());
+                        // The kernel's own packing where it takes the rows, else the
+                        // VNNI layout (the kernel runs any m).
+                        let own = kernel.pack_gemv_x(scheme, &x, m, k);
+                        assert_eq!(own.is_some(), m <= MAX_M_I4, "{name} m={m}");
+                        let xk = own.unwrap_or_else(|| Packed::I4(FixedI4::pack(&x, m, k).unwrap()));
                         let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
                         assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
