@@ -8,7 +8,8 @@
 //!   safetensors file, so loading is a zero-copy view.
 //! * [`QMatrix`]: a view over packed bytes (borrowed from an mmap when
 //!   aligned, copied otherwise), or an owned matrix from [`QMatrix::quantize`].
-//! * [`matmul_q`]: `out = x · Wᵀ + b`, GEMV for decode (`m <= 4`),
+//! * [`matmul_q`]: `out = x · Wᵀ + b`, GEMV for decode (`m <= GEMV_MAX_M`,
+//!   several matrices on one `x` in one pass with [`matmul_q_shared`]),
 //!   dequantized panels + faer for prefill (AMX tiles for int8 / int4 when
 //!   the CPU has them); parallel over output channels
 //!   only, so results do not depend on the thread count.
