@@ -396,13 +396,6 @@ pub(crate) struct FixedI4 {
     corr: Vec<i32>,
 }
 
-/// Position of weight `j` in an int4 digit plane (see [`FixedI4`]).
-fn i4_pos(j: usize) -> usize {
-    let (b, w) = (j / 32, j % 32);
-    let (s, jb) = (b / 4, b % 4);
-    s * 128 + (w / 16) * 64 + jb * 16 + w % 16
-}
-
 impl FixedI4 {
     /// Packs `x[m, k]` (`k % 32 == 0`), or `None` as [`FixedX::pack`].
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
@@ -413,18 +406,28 @@ impl FixedI4 {
         let steps = k.div_ceil(128);
         let mut planes = vec![0u8; m * DIGITS * 128 * steps];
         let mut corr = vec![0i32; m * 16 * steps];
+        let plane = 128 * steps;
         for i in 0..m {
             let xq = &fx.xq[i * k..(i + 1) * k];
-            let pl = &mut planes[i * DIGITS * 128 * steps..(i + 1) * DIGITS * 128 * steps];
+            let pl = &mut planes[i * DIGITS * plane..(i + 1) * DIGITS * plane];
             let cr = &mut corr[i * 16 * steps..(i + 1) * 16 * steps];
-            for (j, &q) in xq.iter().enumerate() {
-                let pos = i4_pos(j);
-                pl[pos] = q as u8;
-                pl[128 * steps + pos] = (q >> 8) as u8;
-                pl[2 * 128 * steps + pos] = (q >> 16) as i8 as u8;
-                // Lane of the step: 4 consecutive bytes of the low or high half.
-                let lane = (pos % 64) / 4;
-                cr[(pos / 128) * 16 + lane] += 8 * q;
+            // Block b (32 weights) of step s = b / 4, slot jb = b % 4: weights
+            // 0..16 at plane offset 128s + 16jb, weights 16..32 at + 64. Both
+            // halves' weights 4l..4l + 4 fall in lane 4jb + l of the step.
+            for (b, blk) in xq.chunks_exact(32).enumerate() {
+                let (st, jb) = (b / 4, b % 4);
+                for (h, half) in blk.chunks_exact(16).enumerate() {
+                    let at = st * 128 + h * 64 + jb * 16;
+                    for d in 0..DIGITS {
+                        for (p, &q) in pl[d * plane + at..][..16].iter_mut().zip(half) {
+                            *p = (q >> (8 * d)) as u8;
+                        }
+                    }
+                    for (l, quad) in half.chunks_exact(4).enumerate() {
+                        let sum = quad.iter().fold(0i32, |a, &q| a.wrapping_add(q));
+                        cr[st * 16 + jb * 4 + l] += 8 * sum;
+                    }
+                }
             }
         }
         Some(FixedI4 { x: fx, steps, planes, corr })
