@@ -16,6 +16,7 @@ use std::path::Path;
 use avblip_loader::{Checkpoint, LoadError, VarBuilder, read_json};
 use avblip_tensor::attention::{AttnDims, Mask, attention_beams, attention_split};
 use avblip_tensor::{Buffer, ops};
+use rayon::prelude::*;
 use serde::Deserialize;
 
 use crate::ModelError;
@@ -644,10 +645,13 @@ impl KvCache {
             return;
         }
         let used = (self.len - self.shared) * self.width;
-        for l in &mut self.layers {
+        // Layers in parallel: the copies for duplicated beams are the step's
+        // only serial memory traffic besides the logits (pure copies, so the
+        // result does not depend on the threads).
+        self.layers.par_iter_mut().for_each(|l| {
             gather(&mut l.k, origin, used);
             gather(&mut l.v, origin, used);
-        }
+        });
         self.batch = origin.len();
     }
 }
