@@ -72,11 +72,7 @@ pub fn matmul_q(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &mut [f32
 /// If `x.len() != m * k`, `out.len() != m * n` or `bias.len() != n`.
 pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &mut [f32], m: usize) {
     let (n, k) = (w.n(), w.k());
-    assert_eq!(x.len(), m * k, "matmul_q: x has {} values, shape [{m}, {k}]", x.len());
-    assert_eq!(out.len(), m * n, "matmul_q: out has {} values, shape [{m}, {n}]", out.len());
-    if let Some(b) = bias {
-        assert_eq!(b.len(), n, "matmul_q: bias has {} values, n = {n}", b.len());
-    }
+    check_shapes(x, w, bias, out, m);
     if m == 0 || n == 0 {
         return;
     }
@@ -167,15 +163,20 @@ pub fn matmul_q_shared_with(kernel: Kernel, x: &[f32], m: usize, products: &mut 
         }
         return;
     }
-    assert_eq!(x.len(), m * k, "matmul_q: x has {} values, shape [{m}, {k}]", x.len());
     for p in products.iter() {
-        let n = p.w.n();
-        assert_eq!(p.out.len(), m * n, "matmul_q: out has {} values, shape [{m}, {n}]", p.out.len());
-        if let Some(b) = p.bias {
-            assert_eq!(b.len(), n, "matmul_q: bias has {} values, n = {n}", b.len());
-        }
+        check_shapes(x, p.w, p.bias, p.out, m);
     }
     gemv_products(kernel, x, m, k, products);
+}
+
+/// The shape checks of [`matmul_q`].
+fn check_shapes(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &[f32], m: usize) {
+    let (n, k) = (w.n(), w.k());
+    assert_eq!(x.len(), m * k, "matmul_q: x has {} values, shape [{m}, {k}]", x.len());
+    assert_eq!(out.len(), m * n, "matmul_q: out has {} values, shape [{m}, {n}]", out.len());
+    if let Some(b) = bias {
+        assert_eq!(b.len(), n, "matmul_q: bias has {} values, n = {n}", b.len());
+    }
 }
 
 /// The decode GEMV of every product (all with `x`'s `k > 0` and one
