@@ -9,6 +9,8 @@
 //!
 //! * `decode`: OPT-2.7B GEMV (`m = 1`), `Throughput::Bytes(weight bytes)`,
 //!   so criterion prints the achieved weight bandwidth.
+//! * `beams`: the same GEMV for 5 activation rows (5-beam search), also
+//!   as weight bandwidth.
 //! * `prefill` (OPT, `m = 64, 300`) and `qformer` (`m = 32`):
 //!   `Throughput::Elements(2·m·n·k)`, so "elem/s" reads as FLOP/s.
 
@@ -27,7 +29,7 @@ use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_grou
 /// matrices of the others are not even built. Any other argument (or none)
 /// keeps everything.
 fn wanted(group: &str) -> bool {
-    const GROUPS: [&str; 3] = ["decode", "prefill", "qformer"];
+    const GROUPS: [&str; 4] = ["decode", "beams", "prefill", "qformer"];
     let filters: Vec<String> =
         std::env::args().skip(1).filter(|a| !a.starts_with('-') && GROUPS.iter().any(|g| a.contains(g))).collect();
     filters.is_empty() || filters.iter().any(|f| f.contains(group))
@@ -68,7 +70,7 @@ fn bench_shape(
         let mut seen = Vec::new();
         for &kernel in &kernels {
             // The decode GEMV (m <= 8) and the prefill path can be different code.
-            let name = if m <= GEMV_MAX_M { kernel.decode_name(scheme) } else { kernel.name(scheme) };
+            let name = if m <= GEMV_MAX_M { kernel.gemv_name(scheme, m, k) } else { kernel.name(scheme) };
             if seen.contains(&name) {
                 continue; // same code path as a kernel already run
             }
@@ -121,6 +123,14 @@ fn decode(c: &mut Criterion) {
     }
 }
 
+/// OPT-2.7B 5-beam decode: the decode shapes with 5 activation rows.
+fn beams(c: &mut Criterion) {
+    let pool = pool();
+    for (n, k) in [(2560, 2560), (10240, 2560), (2560, 10240)] {
+        bench_shape(c, &pool, "beams", &DECODE_SCHEMES, (5, n, k), true, &[]);
+    }
+}
+
 /// OPT-2.7B prefill at 64 and 300 tokens: q/k/v/o, fc1, fc2.
 fn prefill(c: &mut Criterion) {
     let pool = pool();
@@ -146,6 +156,6 @@ criterion_group! {
         .sample_size(10)
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(2));
-    targets = decode, prefill, qformer
+    targets = decode, beams, prefill, qformer
 }
 criterion_main!(benches);

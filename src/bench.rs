@@ -292,13 +292,14 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let decode_tok_s = steps as f64 / decode_s;
     let bytes = model.decode_weight_bytes() as f64;
     let scheme = model.scheme();
-    // The kernels that ran: decode (m = 1 GEMV) and prefill can differ (the amx
-    // kernel's GEMV is the AVX-512 one; int8 decode on VNNI is fixed point).
+    // The kernels that ran: decode (the GEMV for one row per beam) and prefill
+    // can differ (the amx kernel's GEMV is the AVX-512 one; int8 decode on VNNI
+    // is fixed point; int4-g32 is fixed point for one row only).
     let (decode_kernel, prefill_kernel) = if scheme == QuantScheme::F32 {
         ("faer-f32".to_string(), "faer-f32".to_string())
     } else {
         let k = selected_kernel()?;
-        (k.decode_name(scheme).to_string(), k.name(scheme).to_string())
+        (k.gemv_name(scheme, a.num_beams, model.config.hidden_size).to_string(), k.name(scheme).to_string())
     };
     let kernel = if decode_kernel == prefill_kernel {
         decode_kernel.clone()

@@ -30,11 +30,6 @@ fn values(seed: u64, len: usize) -> Vec<f32> {
         .collect()
 }
 
-/// `MAX_M` and `MAX_M_I4` of `kernels/fixed.rs`: the most rows the int8
-/// and int4 VNNI paths take.
-const FIXED_MAX_M: usize = 2;
-const FIXED_MAX_M_I4: usize = 1;
-
 #[test]
 fn rows_do_not_depend_on_the_batch() {
     let schemes = [
@@ -71,19 +66,18 @@ fn rows_do_not_depend_on_the_batch() {
                     matmul_q_with(kernel, &x[..m * k], &w, Some(&bias), &mut y, m);
                     y
                 };
-                // Int8 on VNNI alone runs m <= FIXED_MAX_M rows in fixed point and
-                // more rows (beams) on the f32 GEMV: there, rows are compared with
-                // the same rows of the largest batch instead of the row alone.
-                // (With AMX-INT8 tiles every int8 m <= 8 runs in fixed point; int4
-                // with group 32 runs one row in fixed point.)
-                let name = kernel.decode_name(scheme);
-                let fixed_max_m = if name.contains("i4fx24") { FIXED_MAX_M_I4 } else { FIXED_MAX_M };
-                let fixed = name.contains("fx24") && !name.contains("amx");
+                // Where `m` rows take another code path than one row (int8 on VNNI:
+                // fixed point up to 5 rows when k % 64 == 0, else 2, then the f32
+                // GEMV; int4-g32: fixed point for one row), its rows are compared
+                // with the same rows of the largest batch, which takes the f32 GEMV,
+                // instead of the row alone. So `gemv_name` must tell the path that ran.
                 let full = product(GEMV_MAX_M);
+                assert_eq!(kernel.gemv_name(scheme, GEMV_MAX_M, k), kernel.gemv_name(scheme, 7, k));
                 for m in 2..=GEMV_MAX_M {
                     let y = product(m);
+                    let same_path = kernel.gemv_name(scheme, m, k) == kernel.gemv_name(scheme, 1, k);
                     for i in 0..m {
-                        let (got, want, what) = if fixed && m > fixed_max_m {
+                        let (got, want, what) = if !same_path {
                             (&y[i * n..(i + 1) * n], &full[i * n..(i + 1) * n], format!("m={GEMV_MAX_M}"))
                         } else {
                             (&y[i * n..(i + 1) * n], &single[i][..], "the row alone".to_string())

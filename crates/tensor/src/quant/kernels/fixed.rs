@@ -52,16 +52,25 @@ pub(crate) const QMAX: i32 = (1 << 23) - 1;
 pub(crate) const DIGITS: usize = 3;
 /// Digit planes are padded with zeros to a multiple of this (one `zmm`).
 pub(crate) const PAD: usize = 64;
-/// Most activation rows a call runs in fixed point; [`Kernel::pack_gemv_x`]
-/// declines larger `m` (beams), which take the f32 GEMV. `vpdpbusd` issues on
-/// one port, so each activation row costs 3 uops per 64 weights, against the
-/// f32 kernel's 4 FMAs on two ports plus a widening shared by all rows:
-/// cheaper for 1–2 rows, dearer from about 4. Measured on OPT-2.7B int8,
-/// 5 beams, 2 threads, alternating 8 runs each: 3.65 vs 4.25 tok/s median
-/// with 5 rows in fixed point (2560×2560: 9.2–9.7 vs 11.6–11.7 GB/s).
+/// Most activation rows the VNNI kernel runs on per-row digit planes. Each
+/// row costs 3 `vpdpbusd` per 64 weights plus a horizontal sum per digit,
+/// against the f32 kernel's 4 FMAs plus a widening shared by all rows:
+/// cheaper for 1–2 rows, dearer from about 4. Measured on Sapphire Rapids
+/// (OPT-2.7B int8, 5 beams, 2 threads, alternating 8 runs each): 3.65 vs
+/// 4.25 tok/s median with 5 rows on planes (2560×2560: 9.2–9.7 vs
+/// 11.6–11.7 GB/s). 3–5 rows run on fused digits instead ([`max_m_vnni`]),
+/// larger `m` on the f32 GEMV ([`Kernel::pack_gemv_x`]).
 ///
 /// [`Kernel::pack_gemv_x`]: super::Kernel::pack_gemv_x
 pub(crate) const MAX_M: usize = 2;
+/// The most activation rows the VNNI kernel takes for rows of `k`: up to
+/// [`FUSED_MAX_M`] (beams) when `k` is a positive multiple of 64, whose
+/// digits are then fused ([`FixedX::with_tile_digits`]) so that 16
+/// `vpdpbusd` per 64 weights give every row's digit sums
+/// (`x86_64_avx512::gemv_fused`); else [`MAX_M`].
+pub(crate) fn max_m_vnni(k: usize) -> usize {
+    if k > 0 && k.is_multiple_of(64) { FUSED_MAX_M } else { MAX_M }
+}
 /// [`MAX_M`] with AMX-INT8 tiles (`x86_64_amx_int8::gemv_fixed`), whose cost per
 /// weight does not grow with the rows (up to 16): every decode GEMV.
 pub(crate) const MAX_M_TILES: usize = 8;
@@ -595,12 +604,15 @@ mod tests {
                         }
                         // The kernels take any m (VNNI in passes of two rows, tiles up
                         // to 16); calls only send m <= MAX_M (VNNI) or MAX_M_TILES.
-                        let max_m = if name.contains("amx") { MAX_M_TILES } else { MAX_M };
+                        let amx = name.contains("amx");
+                        let max_m = if amx { MAX_M_TILES } else { max_m_vnni(k) };
                         let packed = kernel.pack_gemv_x(scheme, &x, m, k);
                         assert_eq!(packed.is_some(), m <= max_m, "{name} m={m}");
+                        let min_fused = if amx { 2 } else { MAX_M + 1 };
                         assert_eq!(
                             matches!(&packed, Some(Packed::I8(p)) if p.tile_digits().is_some()),
-                            (2..=max_m).contains(&m) && name.contains("amx") && k % 64 == 0
+                            (min_fused..=max_m).contains(&m) && k % 64 == 0,
+                            "{name} m={m} k={k}: digit tiles"
                         );
                         let xk = packed.unwrap_or_else(|| Packed::I8(FixedX::pack(&x, m, k).unwrap()));
                         let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));

@@ -224,7 +224,7 @@ impl Kernel {
     /// Name of the code path that runs the decode GEMV (`m <= 8`) of
     /// `scheme`: for per-channel int8 the fixed-point kernels,
     /// `x86_64-i8fx24-amx` (AMX-INT8 tiles for beams, VNNI for one row) or
-    /// `x86_64-i8fx24-avx512vnni` (`m <= 2`; beams run the f32 GEMV); else
+    /// `x86_64-i8fx24-avx512vnni` (up to 5 rows, see [`Kernel::gemv_name`]); else
     /// the AVX-512 code for `amx`, else [`Kernel::name`].
     pub fn decode_name(&self, scheme: QuantScheme) -> &'static str {
         match (self.inner, scheme) {
@@ -244,11 +244,12 @@ impl Kernel {
         }
     }
 
-    /// Packs `x[m, k]` as fixed point for [`Kernel::gemv_fixed`] if this
-    /// kernel runs the decode GEMV of `scheme` that way (per-channel int8
-    /// on AVX-512 VNNI, `m <= fixed::MAX_M`, see `fixed.rs`); `None` means
-    /// [`Kernel::gemv`].
-    pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::Packed> {
+    /// How this kernel runs the decode GEMV of `scheme` for `m` rows of
+    /// `k` finite values: `None` on the f32 GEMV ([`Kernel::gemv`]), else in
+    /// fixed point, `Some(true)` with the digits laid out as tiles
+    /// ([`fixed::TileDigits`]: AMX-INT8 for 2..=8 rows, VNNI's fused digits
+    /// for 3..=5).
+    fn fixed_plan(&self, scheme: QuantScheme, m: usize, k: usize) -> Option<bool> {
         // (VNNI, AMX-INT8 tiles)
         let (vnni, tiles) = match self.inner {
             #[cfg(target_arch = "x86_64")]
@@ -257,19 +258,44 @@ impl Kernel {
             Inner::Amx(isa) => (isa.avx512().has_vnni(), isa.has_int8()),
             _ => (false, false),
         };
-        if !vnni {
-            return None;
-        }
         match scheme {
-            QuantScheme::Int8 { group: 0 } if m <= if tiles { fixed::MAX_M_TILES } else { fixed::MAX_M } => {
-                let xp = fixed::FixedX::pack(x, m, k)?;
-                // One row runs on VNNI even with tiles (see `x86_64_amx_int8::gemv_fixed`).
-                Some(fixed::Packed::I8(if tiles && m > 1 { xp.with_tile_digits() } else { xp }))
-            }
-            QuantScheme::Int4 { group: 32 } if m <= fixed::MAX_M_I4 => {
-                fixed::FixedI4::pack(x, m, k).map(fixed::Packed::I4)
-            }
+            _ if !vnni || m == 0 => None,
+            // One row runs on VNNI even with tiles (see `x86_64_amx_int8::gemv_fixed`).
+            QuantScheme::Int8 { group: 0 } if tiles => (m <= fixed::MAX_M_TILES).then_some(m > 1),
+            QuantScheme::Int8 { group: 0 } => (m <= fixed::max_m_vnni(k)).then_some(m > fixed::MAX_M),
+            QuantScheme::Int4 { group: 32 } => (m <= fixed::MAX_M_I4).then_some(false),
             _ => None,
+        }
+    }
+
+    /// Name of the code path that runs the decode GEMV of `scheme` for `m`
+    /// activation rows of length `k` (`m <= 8`): [`Kernel::decode_name`]
+    /// where that runs in fixed point, else the f32 GEMV's name (for
+    /// example int4-g32 with beams).
+    pub fn gemv_name(&self, scheme: QuantScheme, m: usize, k: usize) -> &'static str {
+        match self.fixed_plan(scheme, m, k) {
+            Some(_) => self.decode_name(scheme),
+            #[cfg(target_arch = "x86_64")]
+            None if matches!(self.inner, Inner::Amx(_)) => {
+                let Inner::Amx(isa) = self.inner else { unreachable!() };
+                Kernel { inner: Inner::Avx512(isa.avx512()) }.name(scheme)
+            }
+            None => self.name(scheme),
+        }
+    }
+
+    /// Packs `x[m, k]` as fixed point for [`Kernel::gemv_fixed`] if this
+    /// kernel runs the decode GEMV of `scheme` that way
+    /// ([`Kernel::fixed_plan`]); `None` means [`Kernel::gemv`] (also when a
+    /// value is not finite).
+    pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::Packed> {
+        let tiles = self.fixed_plan(scheme, m, k)?;
+        match scheme {
+            QuantScheme::Int8 { .. } => {
+                let xp = fixed::FixedX::pack(x, m, k)?;
+                Some(fixed::Packed::I8(if tiles { xp.with_tile_digits() } else { xp }))
+            }
+            _ => fixed::FixedI4::pack(x, m, k).map(fixed::Packed::I4),
         }
     }
 

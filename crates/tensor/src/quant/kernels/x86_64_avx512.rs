@@ -7,6 +7,8 @@
 //! does on two cores. So per-channel int8 decode on CPUs with AVX-512 VNNI runs
 //! [`gemv_fixed`] instead: activations as 24-bit fixed point split into three
 //! bytes (`fixed.rs`), 64 weights per `vpdpbusd` and digit, exact integer sums.
+//! For 3–5 activation rows (beams) it runs [`gemv_fused`]: all rows' digits
+//! fused into 16 u32 lanes, 16 `vpdpbusd` per 64 weights for every row.
 //!
 //! * Four rows share each activation load (`R = 4`, then `R = 1` for the
 //!   remainder), and two activation rows share each widened weight vector
@@ -37,7 +39,7 @@ use std::cell::RefCell;
 
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
-use super::fixed::{DIGITS, FixedI4, FixedX};
+use super::fixed::{DIGITS, FUSED_MAX_M, FixedI4, FixedX, TileDigits};
 use crate::quant::format::Rows;
 
 /// Proof that the CPU supports AVX-512 F/BW/VL, AVX2, FMA and F16C, and
@@ -906,6 +908,11 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
     let n = out[0].len();
     assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
     super::check_rows(k, w, n);
+    if let Some(TileDigits::Fused(b)) = xp.tile_digits() {
+        assert!(m <= FUSED_MAX_M && k.is_multiple_of(64) && b.len() == 4 * k, "gemv_fixed: fused digit layout");
+        // SAFETY: `check_rows` passed for n rows, the layout asserted, `isa.vnni` holds.
+        return unsafe { gemv_fused(xp, b, q, s, out) };
+    }
     let mut i = 0;
     while i < m {
         let mx = (m - i).min(VNNI_MX_MAX);
@@ -923,6 +930,100 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
             _ => group!(2),
         }
         i += mx;
+    }
+}
+
+/// Weight rows per block of [`dot_rows_fused`]: independent accumulators
+/// (one `vpdpbusd` chain each) to cover the instruction's latency.
+const FUSED_RB: usize = 16;
+/// Prefetch distance of [`dot_rows_fused`] in each of its rows.
+const FUSED_PF_BYTES: usize = 256;
+
+/// [`gemv_fused`] for `RB` weight rows of stride `k` (`steps = k / 64`):
+/// per row, the 16 lane sums of [`TileDigits::Fused`] (column `d·m + i`
+/// is digit `d` of activation row `i`, column `3m` is `128 · Σ q`). Each
+/// step loads the 16 fused digit vectors once (tile row `t` holds the 4
+/// digits of `k = 64c + 4t ..+ 4` of every column) and, per weight row,
+/// multiplies vector `t` with the row's 4 weights of that quad broadcast
+/// to all lanes: `vpdpbusd` adds `Σ_{j<4} digit[j] · q[j]` to every
+/// column, the weights as the signed operand.
+///
+/// # Safety
+/// `w..w + RB·k` and `b..b + 256·steps` readable, `steps · 64 == k`;
+/// AVX-512 F/BW and VNNI present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize, w: *const i8) -> [[i32; 16]; RB] {
+    let mut acc = [_mm512_setzero_si512(); RB];
+    for c in 0..steps {
+        for t in 0..16 {
+            // SAFETY: step c's tile row t (16 u32) is inside `b`.
+            let bv = unsafe { _mm512_loadu_si512(b.add(256 * c + 16 * t).cast()) };
+            for (r, a) in acc.iter_mut().enumerate() {
+                // SAFETY: bytes 64c + 4t .. +4 of row r < RB exist (64 · steps == k).
+                let quad = unsafe { w.add(r * k + 64 * c + 4 * t).cast::<i32>().read_unaligned() };
+                *a = _mm512_dpbusd_epi32(*a, bv, _mm512_set1_epi32(quad));
+            }
+        }
+        for r in 0..RB {
+            // A prefetch is a hint: it never faults, any address is fine.
+            _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(r * k + 64 * c + FUSED_PF_BYTES).cast());
+        }
+    }
+    let mut out = [[0; 16]; RB];
+    for (o, a) in out.iter_mut().zip(acc) {
+        // SAFETY: `o` is 16 i32 = 64 bytes.
+        unsafe { _mm512_storeu_si512(o.as_mut_ptr().cast(), a) };
+    }
+    out
+}
+
+/// [`gemv_fixed`] for up to `FUSED_MAX_M` activation rows (beams) on the
+/// fused digits `b` ([`TileDigits::Fused`], `k % 64 == 0`): 16 `vpdpbusd`
+/// per 64 weights of a row give all `3m` digit sums at once, where the
+/// per-row planes take `3m` and a horizontal sum per digit and row. The
+/// same exact integers as the twin, so the same bits.
+///
+/// Measured on AMD EPYC family 26 (Zen 5; `vpdpbusd zmm` two per cycle,
+/// like its FMAs, in a register-only loop): `avblip bench`, OPT-2.7B int8,
+/// 5 beams, 2 threads, three alternating rounds against the f32 GEMV:
+/// 10.74 / 10.66 / 7.86 tok/s against 5.36 / 7.56 / 7.05 (28 against
+/// 14–20 GB/s). Prefetching 256 bytes ahead in each of the 16 rows, against
+/// 2 KB (the one-row VNNI distance, which with 16 rows fills L1 with
+/// prefetched lines): criterion `beams`, cache-warm, 27–29 against 20–23
+/// GiB/s; 128, 192 and 512 bytes were no better than 256 in the model or
+/// in criterion. The same loop in assembly, with the row addresses as
+/// four base registers plus `0, k, 2k, 3k` (no address arithmetic in the
+/// body), measured the same as this one.
+///
+/// # Safety
+/// `check_rows(k, w, n)` passed for the output length `n`, `b` is the
+/// fused layout of `xp` (`b.len() == 4k`, `k % 64 == 0`); VNNI present.
+unsafe fn gemv_fused(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
+    let (m, k, n) = (out.len(), xp.k(), out[0].len());
+    let steps = k / 64;
+    let mut finish = |r0: usize, sums: &[[i32; 16]]| {
+        for (dr, t) in sums.iter().enumerate() {
+            let row = r0 + dr;
+            let offset = i64::from(t[3 * m]);
+            for (i, o) in out.iter_mut().enumerate() {
+                let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
+                o[row] = xp.finish(i, dot, s[row]);
+            }
+        }
+    };
+    let mut r0 = 0;
+    while n - r0 >= FUSED_RB {
+        // SAFETY: rows r0..r0+FUSED_RB <= n hold k weights (`check_rows`), `b` as the caller guarantees.
+        let sums = unsafe { dot_rows_fused::<FUSED_RB>(b.as_ptr(), steps, k, q.as_ptr().add(r0 * k)) };
+        finish(r0, &sums);
+        r0 += FUSED_RB;
+    }
+    while r0 < n {
+        // SAFETY: as above, one row.
+        let sums = unsafe { dot_rows_fused::<1>(b.as_ptr(), steps, k, q.as_ptr().add(r0 * k)) };
+        finish(r0, &sums);
+        r0 += 1;
     }
 }
 
