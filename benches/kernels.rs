@@ -162,7 +162,8 @@ fn bench_qformer(c: &mut Criterion) {
         let qf = QFormer::load(cfg.clone(), &VarBuilder::new(&ck, "")).unwrap();
         let (queries, frames) = (random(32 * h, 20), random(100 * e, 21));
         let pool = ThreadPool::new(2).unwrap();
-        let kernel = avblip_tensor::quant::selected_kernel().unwrap().name(scheme);
+        // The query-side products (32 rows) name the path; the 100-frame k/v run the same one.
+        let kernel = avblip_tensor::quant::selected_kernel().unwrap().matmul_name(scheme, 32, h);
         let mut g = c.benchmark_group(format!("qformer-{scheme}"));
         g.sample_size(10).measurement_time(Duration::from_secs(5));
         g.bench_function(format!("{kernel}/blip2-12x768-q32-s100x1024"), |b| {

@@ -21,7 +21,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use avblip_tensor::ThreadPool;
-use avblip_tensor::quant::{GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, matmul_q_with, selected_kernel};
+use avblip_tensor::quant::{Kernel, KernelKind, QMatrix, QuantScheme, matmul_q_with, selected_kernel};
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
 
 /// Whether criterion's name filter can select `group`: a free argument that
@@ -70,7 +70,7 @@ fn bench_shape(
         let mut seen = Vec::new();
         for &kernel in &kernels {
             // The decode GEMV (m <= 8) and the prefill path can be different code.
-            let name = if m <= GEMV_MAX_M { kernel.gemv_name(scheme, m, k) } else { kernel.name(scheme) };
+            let name = kernel.matmul_name(scheme, m, k);
             if seen.contains(&name) {
                 continue; // same code path as a kernel already run
             }

@@ -299,7 +299,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         ("faer-f32".to_string(), "faer-f32".to_string())
     } else {
         let k = selected_kernel()?;
-        (k.gemv_name(scheme, a.num_beams, model.config.hidden_size).to_string(), k.name(scheme).to_string())
+        let hidden = model.config.hidden_size;
+        (k.gemv_name(scheme, a.num_beams, hidden).to_string(), k.matmul_name(scheme, ids.len(), hidden).to_string())
     };
     let kernel = if decode_kernel == prefill_kernel {
         decode_kernel.clone()

@@ -97,25 +97,27 @@ fn rows_do_not_depend_on_the_batch() {
     println!("{checked} batched products checked bit for bit");
 }
 
-/// Per-channel int8 on AMX-INT8 runs every `m` in fixed point: the prefill
-/// GEMM (`m > GEMV_MAX_M`) computes the same exact integers as the decode
-/// GEMV, so each row of a prompt's product is bit-identical to that row
-/// decoded alone (a prompt's logits equal the ones its tokens would get one
-/// at a time). Skipped with a notice where the prefill runs elsewhere.
+/// Per-channel int8 on AMX-INT8 runs every `m` in fixed point, and on VNNI
+/// alone up to 128 rows (fused-digit GEMVs of 5 rows) when `k % 64 == 0`:
+/// the product of `m > GEMV_MAX_M` rows computes the same exact integers as
+/// the decode GEMV, so each row of a prompt's product is bit-identical to
+/// that row decoded alone (a prompt's logits equal the ones its tokens would
+/// get one at a time). `matmul_name` must say so. Skipped with a notice where
+/// the prefill runs elsewhere.
 #[test]
 fn int8_prefill_rows_equal_decode_rows() {
     let scheme = QuantScheme::Int8 { group: 0 };
     let mut checked = 0;
     for kind in available_kernels() {
         let kernel = Kernel::new(kind).expect("available");
-        if !kernel.name(scheme).contains("fx24") {
-            continue;
-        }
         // n with a partial 16-row group; k of one 64-step chunk and of several.
         for (si, &(n, k)) in [(37usize, 64usize), (300, 640), (21, 2560)].iter().enumerate() {
             let w = QMatrix::quantize(&values(300 + si as u64, n * k), n, k, scheme).unwrap();
             let bias = values(400 + si as u64, n);
-            for m in [GEMV_MAX_M + 1, 16, 33, 70] {
+            for m in [GEMV_MAX_M + 1, 16, 33, 70, 128] {
+                if !kernel.matmul_name(scheme, m, k).contains("fx24") {
+                    continue;
+                }
                 let x = values(500 + (si * 100 + m) as u64, m * k);
                 let mut y = vec![0.0; m * n];
                 matmul_q_with(kernel, &x, &w, Some(&bias), &mut y, m);
@@ -125,7 +127,7 @@ fn int8_prefill_rows_equal_decode_rows() {
                     assert!(
                         y[i * n..(i + 1) * n].iter().zip(&one).all(|(a, b)| a.to_bits() == b.to_bits()),
                         "{} n={n} k={k}: row {i} of the {m}-row prefill differs from the row decoded alone",
-                        kernel.name(scheme)
+                        kernel.matmul_name(scheme, m, k)
                     );
                 }
                 checked += 1;
@@ -133,7 +135,7 @@ fn int8_prefill_rows_equal_decode_rows() {
         }
     }
     if checked == 0 {
-        eprintln!("int8_prefill_rows_equal_decode_rows: skipped, no AMX-INT8 fixed-point prefill on this host");
+        eprintln!("int8_prefill_rows_equal_decode_rows: skipped, no fixed-point int8 prefill on this host");
     }
 }
 

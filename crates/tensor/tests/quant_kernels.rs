@@ -88,18 +88,15 @@ fn amx_tol(k: usize, p: f64) -> f64 {
 /// `QMAX` of `kernels/fixed.rs`: the fixed-point decode GEMV's activation steps.
 const FIXED_QMAX: f64 = ((1 << 23) - 1) as f64;
 
-/// Whether `kernel` runs the `m`-row decode GEMV of `scheme` on fixed-point
-/// activations (per-channel int8: AVX-512 VNNI for m <= 2, AMX-INT8 tiles up
-/// to `GEMV_MAX_M`; int4 with group 32: VNNI for m = 1; see
-/// `kernels/fixed.rs`), whose error bound is its own.
+/// Whether `kernel` runs the `m`-row product of `scheme` on fixed-point
+/// activations (`kernels/fixed.rs`; [`Kernel::matmul_name`] tells the path),
+/// whose error bound is its own.
 fn name_fixed_point(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
-    if m > GEMV_MAX_M {
+    if m > GEMV_MAX_M && kernel.kind() == KernelKind::Amx {
         // The AMX-INT8 prefill (`x86_64-i8fx24-amx`) takes k % 64 == 0; other k run on the bf16 tiles.
         return kernel.name(scheme).contains("fx24") && k > 0 && k.is_multiple_of(64);
     }
-    let name = kernel.decode_name(scheme);
-    let vnni_max_m = if name.contains("i4fx24") { 1 } else { 2 };
-    name.contains("fx24-amx") || (name.contains("fx24") && m <= vnni_max_m)
+    kernel.matmul_name(scheme, m, k).contains("fx24")
 }
 
 /// The fixed-point error bound: half an activation step (`max|x_i| / QMAX`)
@@ -165,7 +162,7 @@ fn every_kernel_matches_scalar_twin() {
                                     assert!(
                                         (a - exact).abs() <= tol,
                                         "{} {scheme} m={m} n={n} k={k} [{i},{r}]: {a} vs exact {exact} (tol {tol:e})",
-                                        if m > GEMV_MAX_M { name } else { kernel.decode_name(scheme) }
+                                        kernel.matmul_name(scheme, m, k)
                                     );
                                 }
                             }

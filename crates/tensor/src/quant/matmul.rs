@@ -7,6 +7,11 @@
 //!   integer dot products (`kernels/fixed.rs`). [`matmul_q_shared`] runs
 //!   several matrices on the same `x` (q, k, v) as one packing and one
 //!   parallel pass.
+//! * **Short prompts on VNNI** (per-channel int8, `m <= 128`, `k % 64 ==
+//!   0`, no tiles): the decode GEMV on fused digits, 5 rows at a time, every
+//!   task running all the chunks over its column block ([`gemv_chunked`]):
+//!   each row is bit-identical to that row decoded alone. Q-former layers
+//!   (32 queries, 100 frames) and prompts up to 128 tokens.
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -88,8 +93,16 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     if m <= GEMV_MAX_M {
         return gemv_products(kernel, x, m, k, &mut [QProduct { w, bias, out }]);
     }
+    let xt = kernel.pack_tile_x(w.scheme(), x, m, k);
+    if xt.is_none()
+        && m <= FUSED_GEMM_MAX_M
+        && kernel.fused_gemv(w.scheme(), k)
+        && gemv_chunked(kernel, x, m, k, w, bias, out)
+    {
+        return;
+    }
     let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
-    if let Some(xt) = kernel.pack_tile_x(w.scheme(), x, m, k) {
+    if let Some(xt) = xt {
         let panel = tile_panel(n);
         out_mat.par_col_chunks_mut(panel).enumerate().for_each(|(c, o)| {
             let (r0, nr) = (c * panel, o.ncols());
@@ -210,6 +223,53 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
             add_bias(o_i, bias, r0);
         }
     });
+}
+
+/// Largest `m` above [`GEMV_MAX_M`] that runs as fused-digit GEMVs of
+/// [`FUSED_ROWS`] rows ([`gemv_chunked`]) where the kernel has them.
+/// Measured on AMD EPYC family 26 (Zen 5), 2 threads, against dequant +
+/// faer in the same window: the int8 Q-former (criterion `qformer`,
+/// 32 queries, 100 frames) 42.8 against 66.7 ms; OPT-2.7B prefill of 64
+/// tokens (`avblip bench`, alternating) 1.15 / 1.55 against 1.56 / 1.74 s;
+/// of 300 tokens 5.0 / 5.1 against 4.9 / 4.9 s, so 300 stays on faer. The
+/// cut between 64 and 300 is not measured.
+pub(crate) const FUSED_GEMM_MAX_M: usize = 128;
+/// Activation rows per fused-digit GEMV (`kernels/fixed.rs` `FUSED_MAX_M`).
+const FUSED_ROWS: usize = 5;
+
+/// `out = x · Wᵀ + b` for `m` rows as fixed-point GEMVs of [`FUSED_ROWS`]
+/// rows each, every task running all of them on its column block (which
+/// stays in L2): each output is the row's decode result, bit for bit.
+/// `false` (nothing written) if a value of `x` is not finite.
+fn gemv_chunked(
+    kernel: Kernel,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &QMatrix<'_>,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+) -> bool {
+    let n = w.n();
+    let packs: Option<Vec<_>> =
+        x.chunks(FUSED_ROWS * k).map(|xc| kernel.pack_gemv_x(w.scheme(), xc, xc.len() / k, k)).collect();
+    let Some(packs) = packs else { return false };
+    let rows = gemv_task_rows(w, FUSED_ROWS);
+    let mut per_row: Vec<_> = out.chunks_exact_mut(n).map(|r| r.chunks_mut(rows)).collect();
+    let tasks: Vec<(usize, Vec<&mut [f32]>)> = (0..n.div_ceil(rows))
+        .map(|c| (c * rows, per_row.iter_mut().map(|r| r.next().expect("one chunk per block")).collect()))
+        .collect();
+    debug_assert_eq!(tasks.first().map_or(m, |t| t.1.len()), m);
+    tasks.into_par_iter().for_each(|(r0, mut block)| {
+        let nr = block[0].len();
+        for (xp, chunk) in packs.iter().zip(block.chunks_mut(FUSED_ROWS)) {
+            kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), chunk);
+        }
+        for o_i in block {
+            add_bias(o_i, bias, r0);
+        }
+    });
+    true
 }
 
 /// Output channels per decode task for `m` activation rows: a function of

@@ -268,6 +268,17 @@ impl Kernel {
         }
     }
 
+    /// Whether the decode GEMV of `scheme` for rows of `k` runs 5 rows at a
+    /// time on fused digits without AMX tiles (VNNI, `x86_64_avx512::gemv_fused`).
+    pub(crate) fn fused_gemv(&self, scheme: QuantScheme, k: usize) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if matches!(self.inner, Inner::Avx512(_)) {
+            return self.fixed_plan(scheme, fixed::FUSED_MAX_M, k) == Some(true);
+        }
+        let _ = (scheme, k);
+        false
+    }
+
     /// Name of the code path that runs the decode GEMV of `scheme` for `m`
     /// activation rows of length `k` (`m <= 8`): [`Kernel::decode_name`]
     /// where that runs in fixed point, else the f32 GEMV's name (for
@@ -281,6 +292,22 @@ impl Kernel {
                 Kernel { inner: Inner::Avx512(isa.avx512()) }.name(scheme)
             }
             None => self.name(scheme),
+        }
+    }
+
+    /// Name of the code path [`matmul_q_with`](crate::quant::matmul_q_with)
+    /// runs for `m` rows of `k` finite values: [`Kernel::gemv_name`] for
+    /// decode (`m <= GEMV_MAX_M`); up to `FUSED_GEMM_MAX_M` (128) rows on
+    /// VNNI, per-channel int8 runs fused-digit GEMVs of 5 rows
+    /// ([`Kernel::decode_name`]); else [`Kernel::name`] (dequant + faer,
+    /// or the tiles of the `amx` kernel).
+    pub fn matmul_name(&self, scheme: QuantScheme, m: usize, k: usize) -> &'static str {
+        if m <= super::matmul::GEMV_MAX_M {
+            self.gemv_name(scheme, m, k)
+        } else if m <= super::matmul::FUSED_GEMM_MAX_M && self.fused_gemv(scheme, k) {
+            self.decode_name(scheme)
+        } else {
+            self.name(scheme)
         }
     }
 
