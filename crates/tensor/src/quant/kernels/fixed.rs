@@ -225,6 +225,11 @@ impl FixedX {
         i64::from(t[0]) + (i64::from(t[1]) << 8) + ((i64::from(t[2]) - 128 * i64::from(self.top_sum[i])) << 16)
     }
 
+    /// Row `i`'s scale `s` (`x ≈ s · x_q`; 0 for an all-zero row).
+    pub(crate) fn scale(&self, i: usize) -> f64 {
+        self.scale[i]
+    }
+
     /// The output value of row `i` for the integer dot `dot` and weight scale `ws`.
     pub(crate) fn finish(&self, i: usize, dot: i64, ws: f32) -> f32 {
         (dot as f64 * self.scale[i] * f64::from(ws)) as f32

@@ -978,6 +978,53 @@ unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize,
     out
 }
 
+/// The outputs of 16 weight rows (`r0..r0 + 16`, scales `ws`) from their
+/// fused lane sums: per activation row `i`, its three digit columns and the
+/// offset column gathered across the rows, then, 8 rows per vector,
+/// `dot = d₀ + 2⁸ d₁ + 2¹⁶ (d₂ − offset)` and `(dot · s_i) · ws` in f64,
+/// rounded to f32: `FixedX::finish` of the same integer. Every term and
+/// partial sum is an integer below 2⁵³, so summing them in f64 is exact
+/// and equals `dot as f64`; `d₂ − offset = Σ q · d₂` fits an i32.
+///
+/// Measured: the scalar loop was 9 % of the int8 Q-former's samples.
+///
+/// # Safety
+/// `out[i][r0..r0 + 16]` exist for every `i < out.len() <= FUSED_MAX_M`;
+/// `ws.len() == 16`; AVX-512 F present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&mut [f32]], r0: usize) {
+    let m = out.len();
+    let base = sums.as_ptr().cast::<i32>();
+    let rows = _mm512_setr_epi32(0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240);
+    // SAFETY: lane indices 16r + c < 256 stay inside `sums`.
+    let column =
+        |c: usize| unsafe { _mm512_i32gather_epi32::<4>(_mm512_add_epi32(rows, _mm512_set1_epi32(c as i32)), base) };
+    let offset = column(3 * m);
+    // SAFETY: ws holds 16 values.
+    let w = unsafe {
+        [_mm512_cvtps_pd(_mm256_loadu_ps(ws.as_ptr())), _mm512_cvtps_pd(_mm256_loadu_ps(ws.as_ptr().add(8)))]
+    };
+    for (i, o) in out.iter_mut().enumerate() {
+        let (d0, d1) = (column(i), column(m + i));
+        let d2 = _mm512_sub_epi32(column(2 * m + i), offset);
+        let si = _mm512_set1_pd(xp.scale(i));
+        for (h, wh) in w.iter().enumerate() {
+            let half = |v: __m512i| {
+                let v = if h == 0 { _mm512_castsi512_si256(v) } else { _mm512_extracti64x4_epi64::<1>(v) };
+                _mm512_cvtepi32_pd(v)
+            };
+            let dot = _mm512_fmadd_pd(
+                half(d2),
+                _mm512_set1_pd(65536.0),
+                _mm512_fmadd_pd(half(d1), _mm512_set1_pd(256.0), half(d0)),
+            );
+            let y = _mm512_cvtpd_ps(_mm512_mul_pd(_mm512_mul_pd(dot, si), *wh));
+            // SAFETY: o[r0 + 8h .. + 8] exists (the caller's contract).
+            unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(r0 + 8 * h), y) };
+        }
+    }
+}
+
 /// [`gemv_fixed`] for up to `FUSED_MAX_M` activation rows (beams) on the
 /// fused digits `b` ([`TileDigits::Fused`], `k % 64 == 0`): 16 `vpdpbusd`
 /// per 64 weights of a row give all `3m` digit sums at once, where the
@@ -1002,27 +1049,22 @@ unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize,
 unsafe fn gemv_fused(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
     let (m, k, n) = (out.len(), xp.k(), out[0].len());
     let steps = k / 64;
-    let mut finish = |r0: usize, sums: &[[i32; 16]]| {
-        for (dr, t) in sums.iter().enumerate() {
-            let row = r0 + dr;
-            let offset = i64::from(t[3 * m]);
-            for (i, o) in out.iter_mut().enumerate() {
-                let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
-                o[row] = xp.finish(i, dot, s[row]);
-            }
-        }
-    };
     let mut r0 = 0;
     while n - r0 >= FUSED_RB {
         // SAFETY: rows r0..r0+FUSED_RB <= n hold k weights (`check_rows`), `b` as the caller guarantees.
         let sums = unsafe { dot_rows_fused::<FUSED_RB>(b.as_ptr(), steps, k, q.as_ptr().add(r0 * k)) };
-        finish(r0, &sums);
+        // SAFETY: rows r0..r0+16 <= n of `s` and of every output row exist; AVX-512 F present.
+        unsafe { finish16(xp, &sums, &s[r0..r0 + FUSED_RB], out, r0) };
         r0 += FUSED_RB;
     }
     while r0 < n {
         // SAFETY: as above, one row.
-        let sums = unsafe { dot_rows_fused::<1>(b.as_ptr(), steps, k, q.as_ptr().add(r0 * k)) };
-        finish(r0, &sums);
+        let [t] = unsafe { dot_rows_fused::<1>(b.as_ptr(), steps, k, q.as_ptr().add(r0 * k)) };
+        let offset = i64::from(t[3 * m]);
+        for (i, o) in out.iter_mut().enumerate() {
+            let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
+            o[r0] = xp.finish(i, dot, s[r0]);
+        }
         r0 += 1;
     }
 }
