@@ -10,7 +10,9 @@
 //! for it rows of 3..8-row products are compared with the 8-row product
 //! instead; int4 with group 32 likewise (one row in fixed point). With
 //! AMX-INT8 every int8 m runs in fixed point (VNNI for one row, tiles for
-//! more: the same exact integers).
+//! more: the same exact integers); on VNNI alone, int8 runs up to 5 rows in
+//! fixed point when `k % 64 == 0` (fused digits). `Kernel::gemv_name` says
+//! which path each `m` takes, and the test follows it.
 
 use avblip_tensor::ThreadPool;
 use avblip_tensor::quant::{
@@ -202,4 +204,47 @@ fn shared_pass_equals_separate_products() {
     }
     assert!(checked > 0);
     println!("{checked} shared passes checked bit for bit");
+}
+
+/// A NaN or an infinity in one activation row reaches that row's outputs
+/// and no other, whatever the path (the fixed-point packings decline
+/// non-finite rows, and the call falls back to the f32 code): decode,
+/// beams, the fused-digit chunks of short products and the prefill GEMM.
+#[test]
+fn non_finite_activations_stay_in_their_row() {
+    let schemes = [QuantScheme::F32, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }];
+    let (n, k) = (37usize, 128usize);
+    let mut checked = 0;
+    for kind in available_kernels() {
+        let kernel = Kernel::new(kind).expect("available");
+        for scheme in schemes {
+            let w = QMatrix::quantize(&values(700, n * k), n, k, scheme).unwrap();
+            for m in [1usize, 2, 5, GEMV_MAX_M + 1, 33, 140] {
+                for bad in [f32::NAN, f32::INFINITY] {
+                    let mut x = values(800 + m as u64, m * k);
+                    let row = m / 2;
+                    x[row * k + 3] = bad;
+                    let mut y = vec![0.0f32; m * n];
+                    matmul_q_with(kernel, &x, &w, None, &mut y, m);
+                    let name = kernel.matmul_name(scheme, m, k);
+                    for i in 0..m {
+                        let r = &y[i * n..(i + 1) * n];
+                        if i == row {
+                            assert!(
+                                r.iter().all(|v| !v.is_finite()),
+                                "{name} {scheme} m={m}: row {i} with {bad} gave a finite output"
+                            );
+                        } else {
+                            assert!(
+                                r.iter().all(|v| v.is_finite()),
+                                "{name} {scheme} m={m}: {bad} in row {row} reached row {i}"
+                            );
+                        }
+                    }
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert!(checked > 0);
 }
