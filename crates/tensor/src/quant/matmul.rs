@@ -240,7 +240,8 @@ const FUSED_ROWS: usize = 5;
 /// `out = x · Wᵀ + b` for `m` rows as fixed-point GEMVs of [`FUSED_ROWS`]
 /// rows each, every task running all of them on its column block (which
 /// stays in L2): each output is the row's decode result, bit for bit.
-/// `false` (nothing written) if a value of `x` is not finite.
+/// `false` (nothing written) if a chunk cannot be packed: a value of `x`
+/// is not finite, or `k` is beyond the fixed point's `MAX_K`.
 fn gemv_chunked(
     kernel: Kernel,
     x: &[f32],

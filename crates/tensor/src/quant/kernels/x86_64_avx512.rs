@@ -986,7 +986,8 @@ unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize,
 /// partial sum is an integer below 2⁵³, so summing them in f64 is exact
 /// and equals `dot as f64`; `d₂ − offset = Σ q · d₂` fits an i32.
 ///
-/// Measured: the scalar loop was 9 % of the int8 Q-former's samples.
+/// Measured: the scalar loop it replaces was 9 % of the int8 Q-former's
+/// samples; the Q-former (criterion) went from 42.8 to 34–37 ms.
 ///
 /// # Safety
 /// `out[i][r0..r0 + 16]` exist for every `i < out.len() <= FUSED_MAX_M`;
@@ -1025,7 +1026,8 @@ unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&
     }
 }
 
-/// [`gemv_fixed`] for up to `FUSED_MAX_M` activation rows (beams) on the
+/// [`gemv_fixed`] for up to `FUSED_MAX_M` activation rows (beams, and the
+/// 5-row chunks of short products in `matmul.rs`) on the
 /// fused digits `b` ([`TileDigits::Fused`], `k % 64 == 0`): 16 `vpdpbusd`
 /// per 64 weights of a row give all `3m` digit sums at once, where the
 /// per-row planes take `3m` and a horizontal sum per digit and row. The
@@ -1038,8 +1040,9 @@ unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&
 /// 14–20 GB/s). Prefetching 256 bytes ahead in each of the 16 rows, against
 /// 2 KB (the one-row VNNI distance, which with 16 rows fills L1 with
 /// prefetched lines): criterion `beams`, cache-warm, 27–29 against 20–23
-/// GiB/s; 128, 192 and 512 bytes were no better than 256 in the model or
-/// in criterion. The same loop in assembly, with the row addresses as
+/// GiB/s; 128, 512 and 1024 bytes were slower; 192 bytes measured 33–34
+/// GiB/s in a later criterion run but the same as 256 in the model (8.9–10.5
+/// against 7.9–10.7 tok/s, alternating). The same loop in assembly, with the row addresses as
 /// four base registers plus `0, k, 2k, 3k` (no address arithmetic in the
 /// body), measured the same as this one.
 ///
