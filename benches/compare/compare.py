@@ -355,7 +355,9 @@ def print_tables(args, results: dict, triad: dict) -> None:
     print(f"OPT shape {args.shape} (random weights, seed {SEED}), batch 1, {args.threads} threads, "
           f"{args.new_tokens} new tokens; host {platform.node()}, {os.cpu_count()} CPUs, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     print(f"STREAM-like triad (torch.add(b, c, alpha=s, out=a), 3 x {triad.get('array_mb', 0):.0f} MB, "
-          f"{args.threads} threads, best of 20): {fmt(tri, '.1f')} GB/s")
+          f"{args.threads} threads, best of 20, before and after the engines: "
+          f"{fmt(triad.get('start_gb_s'), '.1f')} and {fmt(triad.get('end_gb_s'), '.1f')} GB/s): "
+          f"{fmt(tri, '.1f')} GB/s, the better one, is the roofline of % triad")
     print(f"Shared, noisy machine (+-10-20 %, other jobs running; load average at start {args.loadavg}): "
           f"compare engines only within this one run. OMP_WAIT_POLICY={args.omp_wait_policy}.")
     print()
@@ -491,6 +493,13 @@ def main() -> int:
         except Exception as e:  # one engine failing still prints the others
             results[eng] = {"error": str(e)}
         log(f"{eng} done in {time.perf_counter() - t0:.1f} s: {json.dumps(results[eng])}")
+    # The triad again at the end: on a shared machine the first one can fall in a
+    # busy moment; % triad uses the better of the two (the machine's roofline).
+    out, _, _ = run_child(worker_cmd(args, "triad"), env=env)
+    end = last_json(out)
+    log(f"triad at the end {end['triad_gb_s']:.1f} GB/s")
+    triad = dict(triad, start_gb_s=triad["triad_gb_s"], end_gb_s=end["triad_gb_s"],
+                 triad_gb_s=max(triad["triad_gb_s"], end["triad_gb_s"]))
     print_tables(args, results, triad)
     if args.json:
         meta = {"shape": args.shape, "threads": args.threads, "prompt_tokens": args.prompt_tokens,
