@@ -5,14 +5,14 @@
 //! the weights (and changes its weight-row blocking with the group size);
 //! this pins that grouping to be invisible in the results, so a beam's
 //! scores never depend on how many other beams are alive. One exception by
-//! design: per-channel int8 on AVX-512 VNNI without AMX-INT8 computes one or
-//! two rows in fixed point and more rows on the f32 GEMV (faster there), so
-//! for it rows of 3..8-row products are compared with the 8-row product
-//! instead; int4 with group 32 likewise (one row in fixed point). With
-//! AMX-INT8 every int8 m runs in fixed point (VNNI for one row, tiles for
-//! more: the same exact integers); on VNNI alone, int8 runs up to 5 rows in
-//! fixed point when `k % 64 == 0` (fused digits). `Kernel::gemv_name` says
-//! which path each `m` takes, and the test follows it.
+//! design: where `m` rows take another code path than one row, its rows are
+//! compared with the same rows of the 8-row product instead. Per-channel
+//! int8 on AVX-512 VNNI without AMX-INT8 computes up to 5 rows in fixed point
+//! when `k % 64 == 0` (fused digits; else 2) and more rows on the f32 GEMV;
+//! int4 with group 32 computes one row in fixed point. With AMX-INT8 every
+//! int8 m runs in fixed point (VNNI for one row, tiles for more: the same
+//! exact integers). `Kernel::gemv_name` says which path each `m` takes, and
+//! the test follows it.
 
 use avblip_tensor::ThreadPool;
 use avblip_tensor::quant::{

@@ -206,11 +206,7 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
             continue;
         }
         let rows = gemv_task_rows(p.w, m);
-        let mut per_row: Vec<_> = p.out.chunks_exact_mut(n).map(|r| r.chunks_mut(rows)).collect();
-        for c in 0..n.div_ceil(rows) {
-            let block: Vec<&mut [f32]> = per_row.iter_mut().map(|r| r.next().expect("one chunk per block")).collect();
-            tasks.push((j, c * rows, block));
-        }
+        tasks.extend(column_blocks(p.out, n, rows).into_iter().map(|(r0, block)| (j, r0, block)));
     }
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
@@ -234,8 +230,8 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
 /// of 300 tokens 5.0 / 5.1 against 4.9 / 4.9 s, so 300 stays on faer. The
 /// cut between 64 and 300 is not measured.
 pub(crate) const FUSED_GEMM_MAX_M: usize = 128;
-/// Activation rows per fused-digit GEMV (`kernels/fixed.rs` `FUSED_MAX_M`).
-const FUSED_ROWS: usize = 5;
+/// Activation rows per fused-digit GEMV.
+const FUSED_ROWS: usize = super::kernels::fixed::FUSED_MAX_M;
 
 /// `out = x · Wᵀ + b` for `m` rows as fixed-point GEMVs of [`FUSED_ROWS`]
 /// rows each, every task running all of them on its column block (which
@@ -255,11 +251,7 @@ fn gemv_chunked(
     let packs: Option<Vec<_>> =
         x.chunks(FUSED_ROWS * k).map(|xc| kernel.pack_gemv_x(w.scheme(), xc, xc.len() / k, k)).collect();
     let Some(packs) = packs else { return false };
-    let rows = gemv_task_rows(w, FUSED_ROWS);
-    let mut per_row: Vec<_> = out.chunks_exact_mut(n).map(|r| r.chunks_mut(rows)).collect();
-    let tasks: Vec<(usize, Vec<&mut [f32]>)> = (0..n.div_ceil(rows))
-        .map(|c| (c * rows, per_row.iter_mut().map(|r| r.next().expect("one chunk per block")).collect()))
-        .collect();
+    let tasks = column_blocks(out, n, gemv_task_rows(w, FUSED_ROWS));
     debug_assert_eq!(tasks.first().map_or(m, |t| t.1.len()), m);
     tasks.into_par_iter().for_each(|(r0, mut block)| {
         let nr = block[0].len();
@@ -271,6 +263,16 @@ fn gemv_chunked(
         }
     });
     true
+}
+
+/// The column blocks of `out` (rows of `n`) for tasks of `rows` output
+/// channels: per block its first channel and, for every output row, the
+/// block's slice of it.
+fn column_blocks(out: &mut [f32], n: usize, rows: usize) -> Vec<(usize, Vec<&mut [f32]>)> {
+    let mut per_row: Vec<_> = out.chunks_exact_mut(n).map(|r| r.chunks_mut(rows)).collect();
+    (0..n.div_ceil(rows))
+        .map(|c| (c * rows, per_row.iter_mut().map(|r| r.next().expect("one chunk per block")).collect()))
+        .collect()
 }
 
 /// Output channels per decode task for `m` activation rows: a function of

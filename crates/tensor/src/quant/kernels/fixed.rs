@@ -607,8 +607,9 @@ mod tests {
                         if !name.contains("fx24") {
                             continue;
                         }
-                        // The kernels take any m (VNNI in passes of two rows, tiles up
-                        // to 16); calls only send m <= MAX_M (VNNI) or MAX_M_TILES.
+                        // The kernels take any m (VNNI planes in passes of two rows, fused
+                        // digits up to 5, tiles up to 16); calls only send m <= max_m_vnni(k)
+                        // (VNNI) or MAX_M_TILES.
                         let amx = name.contains("amx");
                         let max_m = if amx { MAX_M_TILES } else { max_m_vnni(k) };
                         let packed = kernel.pack_gemv_x(scheme, &x, m, k);

@@ -284,14 +284,12 @@ impl Kernel {
     /// where that runs in fixed point, else the f32 GEMV's name (for
     /// example int4-g32 with beams).
     pub fn gemv_name(&self, scheme: QuantScheme, m: usize, k: usize) -> &'static str {
-        match self.fixed_plan(scheme, m, k) {
-            Some(_) => self.decode_name(scheme),
+        match (self.fixed_plan(scheme, m, k), self.inner) {
+            (Some(_), _) => self.decode_name(scheme),
+            // The amx kernel's GEMV is the AVX-512 one.
             #[cfg(target_arch = "x86_64")]
-            None if matches!(self.inner, Inner::Amx(_)) => {
-                let Inner::Amx(isa) = self.inner else { unreachable!() };
-                Kernel { inner: Inner::Avx512(isa.avx512()) }.name(scheme)
-            }
-            None => self.name(scheme),
+            (None, Inner::Amx(isa)) => Kernel { inner: Inner::Avx512(isa.avx512()) }.name(scheme),
+            (None, _) => self.name(scheme),
         }
     }
 
