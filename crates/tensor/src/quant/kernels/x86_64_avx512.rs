@@ -737,11 +737,26 @@ const VNNI_PF_BYTES: usize = 2048;
 /// (`prefetcht1`), this far ahead. The likely reason it helps (this VM has
 /// no counters to confirm it): each L1 prefetch holds one of a core's ~16
 /// line-fill buffers, too few lines in flight to cover DRAM latency, while
-/// L2 prefetches queue in the L2's larger miss queue. OPT-2.7B greedy decode (`avblip
-/// bench`, 2 threads, alternating runs, medians of 6): int8 7.12 → 8.47 tok/s,
-/// int4-g32 7.60 → 8.43 (of 5); 3 KB and 6 KB ahead were no better than 4 KB,
-/// and the same second prefetch in the beam tile loop gave nothing.
-const VNNI_PF_L2_BYTES: usize = 4096;
+/// L2 prefetches queue in the L2's larger miss queue.
+///
+/// Measured, OPT-2.7B greedy decode (`avblip bench`, 2 threads, alternating
+/// runs):
+/// * Sapphire Rapids, medians of 6: none against 4 KB, int8 7.12 → 8.47
+///   tok/s, int4-g32 7.60 → 8.43 (of 5); 3 KB and 6 KB were no better than
+///   4 KB; the same second prefetch in the beam tile loop gave nothing.
+/// * AMD EPYC family 25 (Zen 4, 32 KB L1), three rounds: 4 KB against 8 KB,
+///   int8 9.54 / 9.06 / 8.70 against 11.05 / 10.85 / 11.08 tok/s. Streaming
+///   ~1 GB of one decode shape from DRAM, interleaved in one process
+///   (medians of 9, GB/s, 4 KB → 8 KB): 2560² 26.6 → 32.4 and 24.6 → 33.4,
+///   10240×2560 25.4 → 29.4 and 22.4 → 25.3, 2560×10240 20.8 → 22.8 and
+///   20.5 → 21.7; 12 and 16 KB measured as 8 KB. 8 KB was not measured on
+///   Sapphire Rapids or Zen 5.
+const VNNI_PF_L2_BYTES: usize = 8192;
+/// [`VNNI_PF_L2_BYTES`] of the int4 pair kernel, whose two rows advance
+/// together: 8 KB, twice the one-row distance it was measured with (4 KB).
+/// Zen 4 did not tell 8 KB from 16 KB (three alternating rounds: 8.01 /
+/// 10.42 / 11.09 against 9.73 / 11.58 / 7.62 tok/s).
+const I4_PF_L2_BYTES: usize = 8192;
 
 /// VNNI fixed-point int8 GEMV (see `fixed.rs`): for `RR` weight rows of
 /// stride `k` and `MX` activation rows (digit planes at `d[i]`, plane
@@ -1078,7 +1093,8 @@ unsafe fn gemv_fused(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mu
 /// block-sum reduction; each row's lanes see exactly the operations of the
 /// twin, so a row's result does not depend on its partner (a lone last row
 /// is passed as both). Each row is prefetched twice as far ahead as a lone
-/// row would be: the pair consumes two rows per step.
+/// row would be: the pair consumes two rows per step (into L2:
+/// [`I4_PF_L2_BYTES`]).
 ///
 /// Against one row per call (and `q = u − 8` unpacked for the low digits),
 /// OPT-2.7B int4-g32 decode shapes, 2 threads: cache-warm (criterion)
@@ -1135,7 +1151,7 @@ unsafe fn dot_row_pair_i4g_vnni(
                 }
             };
             _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(2 * VNNI_PF_BYTES + o).cast());
-            _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(2 * VNNI_PF_L2_BYTES + o).cast());
+            _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(I4_PF_L2_BYTES + o).cast());
             let ulo = _mm512_and_si512(b, low);
             let uhi = _mm512_and_si512(_mm512_srli_epi16::<4>(b), low);
             let z = _mm512_setzero_si512();
