@@ -100,7 +100,7 @@ fn rows_do_not_depend_on_the_batch() {
 }
 
 /// Per-channel int8 on AMX-INT8 runs every `m` in fixed point, and on VNNI
-/// alone up to 128 rows (fused-digit GEMVs of 5 rows) when `k % 64 == 0`:
+/// alone up to 512 rows (fused-digit GEMVs of 5 rows) when `k % 64 == 0`:
 /// the product of `m > GEMV_MAX_M` rows computes the same exact integers as
 /// the decode GEMV, so each row of a prompt's product is bit-identical to
 /// that row decoded alone (a prompt's logits equal the ones its tokens would
@@ -116,7 +116,7 @@ fn int8_prefill_rows_equal_decode_rows() {
         for (si, &(n, k)) in [(37usize, 64usize), (300, 640), (21, 2560)].iter().enumerate() {
             let w = QMatrix::quantize(&values(300 + si as u64, n * k), n, k, scheme).unwrap();
             let bias = values(400 + si as u64, n);
-            for m in [GEMV_MAX_M + 1, 16, 33, 70, 128] {
+            for m in [GEMV_MAX_M + 1, 16, 33, 70, 128, 300, 512] {
                 if !kernel.matmul_name(scheme, m, k).contains("fx24") {
                     continue;
                 }
@@ -219,7 +219,7 @@ fn non_finite_activations_stay_in_their_row() {
         let kernel = Kernel::new(kind).expect("available");
         for scheme in schemes {
             let w = QMatrix::quantize(&values(700, n * k), n, k, scheme).unwrap();
-            for m in [1usize, 2, 5, GEMV_MAX_M + 1, 33, 140] {
+            for m in [1usize, 2, 5, GEMV_MAX_M + 1, 33, 140, 520] {
                 for bad in [f32::NAN, f32::INFINITY] {
                     let mut x = values(800 + m as u64, m * k);
                     let row = m / 2;

@@ -7,11 +7,11 @@
 //!   integer dot products (`kernels/fixed.rs`). [`matmul_q_shared`] runs
 //!   several matrices on the same `x` (q, k, v) as one packing and one
 //!   parallel pass.
-//! * **Short prompts on VNNI** (per-channel int8, `m <= 128`, `k % 64 ==
+//! * **Prompts on VNNI** (per-channel int8, `m <= 512`, `k % 64 ==
 //!   0`, no tiles): the decode GEMV on fused digits, 5 rows at a time, every
 //!   task running all the chunks over its column block ([`gemv_chunked`]):
 //!   each row is bit-identical to that row decoded alone. Q-former layers
-//!   (32 queries, 100 frames) and prompts up to 128 tokens.
+//!   (32 queries, 100 frames) and prompts up to 512 tokens.
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -222,14 +222,28 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
 }
 
 /// Largest `m` above [`GEMV_MAX_M`] that runs as fused-digit GEMVs of
-/// [`FUSED_ROWS`] rows ([`gemv_chunked`]) where the kernel has them.
-/// Measured on AMD EPYC family 26 (Zen 5), 2 threads, against dequant +
-/// faer in the same window: the int8 Q-former (criterion `qformer`,
-/// 32 queries, 100 frames) 42.8 against 66.7 ms; OPT-2.7B prefill of 64
-/// tokens (`avblip bench`, alternating) 1.15 / 1.55 against 1.56 / 1.74 s;
-/// of 300 tokens 5.0 / 5.1 against 4.9 / 4.9 s, so 300 stays on faer. The
-/// cut between 64 and 300 is not measured.
-pub(crate) const FUSED_GEMM_MAX_M: usize = 128;
+/// [`FUSED_ROWS`] rows ([`gemv_chunked`]) where the kernel has them. Above
+/// it, dequant + faer: the packed digits of all chunks (about 6.4 bytes
+/// per activation, 33 MB at 512 × 10240) are built before the parallel
+/// pass, and faer's f32 GEMM amortizes its dequant over long prompts.
+///
+/// Measured against dequant + faer, OPT-2.7B shape, 2 threads, alternating
+/// `avblip bench` runs in the same window (prefill seconds):
+/// * AMD EPYC family 26 (Zen 5): the int8 Q-former (criterion `qformer`, 32
+///   queries, 100 frames) 42.8 against 66.7 ms; 64 tokens 1.15 / 1.55
+///   against 1.56 / 1.74; 300 tokens 5.0 / 5.1 against 4.9 / 4.9.
+/// * AMD EPYC family 25 (Zen 4, `vpdpbusd zmm` and FMA one per cycle):
+///   64 tokens 2.29 / 2.16 / 2.83 against 2.94 / 3.19 / 3.03; 200 tokens
+///   8.50 / 8.77 against 10.36 / 9.17; 300 tokens 10.99 / 10.24 against
+///   12.8 / 11.06; 500 tokens 19.64 / 19.37 against 22.89 / 20.94. There
+///   the fused kernel runs at about 90 % of one `vpdpbusd` per cycle (perf:
+///   69 % of the samples of a 300-token prefill, 6.7 s of instructions at
+///   that rate, in 10.2–11.0 s).
+///
+/// So 512 covers one clip's prefill (the 64 query tokens plus up to about
+/// 400 of text) and the 300-token benchmark; on Zen 5 that costs 2–4 % at
+/// 300 tokens, within that machine's noise, and gains 10–20 % on Zen 4.
+pub(crate) const FUSED_GEMM_MAX_M: usize = 512;
 /// Activation rows per fused-digit GEMV.
 const FUSED_ROWS: usize = super::kernels::fixed::FUSED_MAX_M;
 

@@ -295,7 +295,7 @@ impl Kernel {
 
     /// Name of the code path [`matmul_q_with`](crate::quant::matmul_q_with)
     /// runs for `m` rows of `k` finite values: [`Kernel::gemv_name`] for
-    /// decode (`m <= GEMV_MAX_M`); up to `FUSED_GEMM_MAX_M` (128) rows on
+    /// decode (`m <= GEMV_MAX_M`); up to `FUSED_GEMM_MAX_M` (512) rows on
     /// VNNI, per-channel int8 runs fused-digit GEMVs of 5 rows
     /// ([`Kernel::decode_name`]); else [`Kernel::name`] (dequant + faer,
     /// or the tiles of the `amx` kernel).
