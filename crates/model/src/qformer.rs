@@ -118,12 +118,25 @@ impl AttnBlock {
         })
     }
 
-    /// `x = LN(x + dense(MHA(q = x, k = v = kv)))`; `kv` has `s` rows.
-    fn forward(&self, x: &mut [f32], lq: usize, kv: &[f32], s: usize, heads: usize) {
+    /// `x = LN(x + dense(MHA(q = x, k = v = kv)))`: self-attention for
+    /// `kv = None`, else cross-attention over `kv = (encoder, s)` (`s` rows).
+    /// The projections that read the same input share one pass
+    /// ([`Linear::forward_shared`]: the same outputs as one by one).
+    fn forward(&self, x: &mut [f32], lq: usize, kv: Option<(&[f32], usize)>, heads: usize) {
         let h = self.query.n_out;
-        let q = self.query.forward(x, lq);
-        let k = self.key.forward(kv, s);
-        let v = self.value.forward(kv, s);
+        let s = kv.map_or(lq, |(_, s)| s);
+        let (mut k, mut v) = (vec![0.0; s * h], vec![0.0; s * h]);
+        let q = match kv {
+            None => {
+                let mut q = vec![0.0; lq * h];
+                Linear::forward_shared(&[&self.query, &self.key, &self.value], x, lq, &mut [&mut q, &mut k, &mut v]);
+                q
+            }
+            Some((enc, s)) => {
+                Linear::forward_shared(&[&self.key, &self.value], enc, s, &mut [&mut k, &mut v]);
+                self.query.forward(x, lq)
+            }
+        };
         let mut ctx = vec![0.0; lq * h];
         let dims = AttnDims { lq, lk: s, heads, head_dim: h / heads };
         attention(&q, &k, &v, dims, ((h / heads) as f32).powf(-0.5), Mask::default(), &mut ctx);
@@ -186,10 +199,9 @@ impl QFormer {
         let mut x = queries[..nq * self.config.hidden_size].to_vec();
         self.layernorm.forward(&mut x);
         for layer in &self.layers {
-            let kv = x.clone();
-            layer.attention.forward(&mut x, nq, &kv, nq, heads);
+            layer.attention.forward(&mut x, nq, None, heads);
             if let Some(cross) = &layer.crossattention {
-                cross.forward(&mut x, nq, encoder, s, heads);
+                cross.forward(&mut x, nq, Some((encoder, s)), heads);
             }
             let mut hmid = layer.intermediate.forward(&x, nq);
             ops::gelu(&mut hmid);

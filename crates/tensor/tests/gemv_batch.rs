@@ -142,9 +142,10 @@ fn int8_prefill_rows_equal_decode_rows() {
 }
 
 /// `matmul_q_shared` (one packing of `x` and one parallel pass over the
-/// column blocks of several matrices, as for q, k and v) gives, bit for
-/// bit, the outputs of separate `matmul_q` calls, on 1 and 2 threads; also
-/// where it falls back to separate calls (prefill sizes, mixed schemes).
+/// column blocks of several matrices, as for q, k and v: decode, and the
+/// fused-digit chunks of prompts on VNNI) gives, bit for bit, the outputs
+/// of separate `matmul_q` calls, on 1 and 2 threads; also where it falls
+/// back to separate calls (prefill on faer or tiles, mixed schemes).
 #[test]
 fn shared_pass_equals_separate_products() {
     let schemes = [QuantScheme::F32, QuantScheme::F16, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }];
@@ -168,7 +169,7 @@ fn shared_pass_equals_separate_products() {
                 let biases: Vec<Vec<f32>> = ns.iter().enumerate().map(|(j, &n)| values(700 + j as u64, n)).collect();
                 // The first matrix has no bias.
                 let bias = |j: usize| (j > 0).then(|| &biases[j][..]);
-                for m in [1usize, 2, 5, GEMV_MAX_M, GEMV_MAX_M + 3] {
+                for m in [1usize, 2, 5, GEMV_MAX_M, GEMV_MAX_M + 3, 33, 140, 520] {
                     let x = values((800 + m) as u64, m * k);
                     let want: Vec<Vec<f32>> = ws
                         .iter()

@@ -35,7 +35,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use std::cell::RefCell;
 
-use super::format::{QMatrix, Rows};
+use super::format::{QMatrix, QuantScheme, Rows};
 use super::kernels::{Kernel, selected_kernel};
 
 /// Largest `m` that goes through the GEMV kernel rather than dequant + GEMM.
@@ -93,14 +93,10 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     if m <= GEMV_MAX_M {
         return gemv_products(kernel, x, m, k, &mut [QProduct { w, bias, out }]);
     }
-    let xt = kernel.pack_tile_x(w.scheme(), x, m, k);
-    if xt.is_none()
-        && m <= FUSED_GEMM_MAX_M
-        && kernel.fused_gemv(w.scheme(), k)
-        && gemv_chunked(kernel, x, m, k, w, bias, out)
-    {
+    if chunked(kernel, w.scheme(), m, k) && gemv_chunked(kernel, x, m, k, &mut [QProduct { w, bias, out: &mut *out }]) {
         return;
     }
+    let xt = kernel.pack_tile_x(w.scheme(), x, m, k);
     let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
     if let Some(xt) = xt {
         let panel = tile_panel(n);
@@ -145,12 +141,14 @@ pub struct QProduct<'a, 'w> {
 
 /// [`matmul_q`] for several matrices that multiply the same `x` (an
 /// attention block's q, k and v projections): with one kernel selection
-/// and, for decode (`m <= GEMV_MAX_M`) when every matrix has the same
-/// scheme, one packing of `x` and one parallel pass over all of their
-/// column blocks, so the two cores wait for each other once instead of
-/// once per matrix. Each block is the one [`matmul_q`] would run (its size
-/// depends on its own matrix only), so the outputs are bit for bit those
-/// of separate [`matmul_q`] calls. Otherwise the products run one by one.
+/// and, when every matrix has the same scheme, for decode (`m <=
+/// GEMV_MAX_M`) and for the fused-digit chunks of prompts on VNNI
+/// ([`gemv_chunked`]), one packing of `x` and one parallel pass over all of
+/// their column blocks, so the two cores wait for each other once instead
+/// of once per matrix. Each block is the one [`matmul_q`] would run (its
+/// size depends on its own matrix only), so the outputs are bit for bit
+/// those of separate [`matmul_q`] calls. Otherwise the products run one by
+/// one.
 ///
 /// # Panics
 /// If the matrices differ in `k`, or as [`matmul_q`] for any product.
@@ -169,17 +167,21 @@ pub fn matmul_q_shared_with(kernel: Kernel, x: &[f32], m: usize, products: &mut 
     for p in products.iter() {
         assert_eq!(p.w.k(), k, "matmul_q_shared: matrices with k = {k} and {}", p.w.k());
     }
-    let shared = m > 0 && k > 0 && m <= GEMV_MAX_M && products.iter().all(|p| p.w.scheme() == scheme);
-    if !shared {
-        for p in products {
-            matmul_q_with(kernel, x, p.w, p.bias, p.out, m);
+    let same = m > 0 && k > 0 && products.iter().all(|p| p.w.scheme() == scheme);
+    if same && (m <= GEMV_MAX_M || chunked(kernel, scheme, m, k)) {
+        for p in products.iter() {
+            check_shapes(x, p.w, p.bias, p.out, m);
         }
-        return;
+        if m <= GEMV_MAX_M {
+            return gemv_products(kernel, x, m, k, products);
+        }
+        if gemv_chunked(kernel, x, m, k, products) {
+            return;
+        }
     }
-    for p in products.iter() {
-        check_shapes(x, p.w, p.bias, p.out, m);
+    for p in products {
+        matmul_q_with(kernel, x, p.w, p.bias, p.out, m);
     }
-    gemv_products(kernel, x, m, k, products);
 }
 
 /// The shape checks of [`matmul_q`].
@@ -247,27 +249,39 @@ pub(crate) const FUSED_GEMM_MAX_M: usize = 512;
 /// Activation rows per fused-digit GEMV.
 const FUSED_ROWS: usize = super::kernels::fixed::FUSED_MAX_M;
 
-/// `out = x · Wᵀ + b` for `m` rows as fixed-point GEMVs of [`FUSED_ROWS`]
-/// rows each, every task running all of them on its column block (which
-/// stays in L2): each output is the row's decode result, bit for bit.
-/// `false` (nothing written) if a chunk cannot be packed: a value of `x`
-/// is not finite, or `k` is beyond the fixed point's `MAX_K`.
-fn gemv_chunked(
-    kernel: Kernel,
-    x: &[f32],
-    m: usize,
-    k: usize,
-    w: &QMatrix<'_>,
-    bias: Option<&[f32]>,
-    out: &mut [f32],
-) -> bool {
-    let n = w.n();
+/// Whether [`matmul_q_with`] runs `m > GEMV_MAX_M` rows of `k` as
+/// [`gemv_chunked`] (per-channel int8 on VNNI without AMX tiles, up to
+/// [`FUSED_GEMM_MAX_M`] rows, `k % 64 == 0`), values permitting.
+fn chunked(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
+    m <= FUSED_GEMM_MAX_M && kernel.fused_gemv(scheme, k)
+}
+
+/// `out = x · Wᵀ + b` of every product (all with `x`'s `k`, one scheme,
+/// shapes checked) for `m` rows as fixed-point GEMVs of [`FUSED_ROWS`]
+/// rows each: `x` packed once, then one
+/// parallel pass over the column blocks of all products, every task
+/// running all the chunks on its block (which stays in L2). Each output is
+/// the row's decode result, bit for bit. `false` (nothing written) if a
+/// chunk cannot be packed: a value of `x` is not finite, or `k` is beyond
+/// the fixed point's `MAX_K`.
+fn gemv_chunked(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) -> bool {
+    let scheme = products[0].w.scheme();
     let packs: Option<Vec<_>> =
-        x.chunks(FUSED_ROWS * k).map(|xc| kernel.pack_gemv_x(w.scheme(), xc, xc.len() / k, k)).collect();
+        x.chunks(FUSED_ROWS * k).map(|xc| kernel.pack_gemv_x(scheme, xc, xc.len() / k, k)).collect();
     let Some(packs) = packs else { return false };
-    let tasks = column_blocks(out, n, gemv_task_rows(w, FUSED_ROWS));
-    debug_assert_eq!(tasks.first().map_or(m, |t| t.1.len()), m);
-    tasks.into_par_iter().for_each(|(r0, mut block)| {
+    let specs: Vec<(&QMatrix<'_>, Option<&[f32]>)> = products.iter().map(|p| (p.w, p.bias)).collect();
+    let mut tasks = Vec::new();
+    for (j, p) in products.iter_mut().enumerate() {
+        let n = p.w.n();
+        if n == 0 {
+            continue;
+        }
+        let blocks = column_blocks(p.out, n, gemv_task_rows(p.w, FUSED_ROWS));
+        debug_assert_eq!(blocks.first().map_or(m, |t| t.1.len()), m);
+        tasks.extend(blocks.into_iter().map(|(r0, block)| (j, r0, block)));
+    }
+    tasks.into_par_iter().for_each(|(j, r0, mut block)| {
+        let (w, bias) = specs[j];
         let nr = block[0].len();
         for (xp, chunk) in packs.iter().zip(block.chunks_mut(FUSED_ROWS)) {
             kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), chunk);
