@@ -199,17 +199,7 @@ fn check_shapes(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &[f32], m
 /// one parallel pass over the column blocks of all products.
 fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) {
     let xp = kernel.pack_gemv_x(products[0].w.scheme(), x, m, k);
-    let specs: Vec<(&QMatrix<'_>, Option<&[f32]>)> = products.iter().map(|p| (p.w, p.bias)).collect();
-    // Per product, its column blocks: (product, first channel, the block's m output rows).
-    let mut tasks = Vec::new();
-    for (j, p) in products.iter_mut().enumerate() {
-        let n = p.w.n();
-        if n == 0 {
-            continue;
-        }
-        let rows = gemv_task_rows(p.w, m);
-        tasks.extend(column_blocks(p.out, n, rows).into_iter().map(|(r0, block)| (j, r0, block)));
-    }
+    let (specs, tasks) = product_tasks(products, m);
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
         let nr = block[0].len();
@@ -269,17 +259,8 @@ fn gemv_chunked(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [Q
     let packs: Option<Vec<_>> =
         x.chunks(FUSED_ROWS * k).map(|xc| kernel.pack_gemv_x(scheme, xc, xc.len() / k, k)).collect();
     let Some(packs) = packs else { return false };
-    let specs: Vec<(&QMatrix<'_>, Option<&[f32]>)> = products.iter().map(|p| (p.w, p.bias)).collect();
-    let mut tasks = Vec::new();
-    for (j, p) in products.iter_mut().enumerate() {
-        let n = p.w.n();
-        if n == 0 {
-            continue;
-        }
-        let blocks = column_blocks(p.out, n, gemv_task_rows(p.w, FUSED_ROWS));
-        debug_assert_eq!(blocks.first().map_or(m, |t| t.1.len()), m);
-        tasks.extend(blocks.into_iter().map(|(r0, block)| (j, r0, block)));
-    }
+    let (specs, tasks) = product_tasks(products, FUSED_ROWS);
+    debug_assert!(tasks.iter().all(|t| t.2.len() == m));
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
         let nr = block[0].len();
@@ -291,6 +272,31 @@ fn gemv_chunked(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [Q
         }
     });
     true
+}
+
+/// A product's weights and bias.
+type Spec<'a, 'w> = (&'a QMatrix<'w>, Option<&'a [f32]>);
+/// One column block of a product: (product, first channel, the block's
+/// slice of every output row).
+type Task<'s> = (usize, usize, Vec<&'s mut [f32]>);
+
+/// The [`Spec`] of every product, and the column blocks of all of them as
+/// tasks of [`gemv_task_rows`]`(w, task_m)` channels each.
+fn product_tasks<'s, 'a, 'w>(
+    products: &'s mut [QProduct<'a, 'w>],
+    task_m: usize,
+) -> (Vec<Spec<'a, 'w>>, Vec<Task<'s>>) {
+    let specs = products.iter().map(|p| (p.w, p.bias)).collect();
+    let mut tasks = Vec::new();
+    for (j, p) in products.iter_mut().enumerate() {
+        let n = p.w.n();
+        if n == 0 {
+            continue;
+        }
+        let blocks = column_blocks(&mut *p.out, n, gemv_task_rows(p.w, task_m));
+        tasks.extend(blocks.into_iter().map(|(r0, block)| (j, r0, block)));
+    }
+    (specs, tasks)
 }
 
 /// The column blocks of `out` (rows of `n`) for tasks of `rows` output
