@@ -215,9 +215,10 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
 
 /// Largest `m` above [`GEMV_MAX_M`] that runs as fused-digit GEMVs of
 /// [`FUSED_ROWS`] rows ([`gemv_chunked`]) where the kernel has them. Above
-/// it, dequant + faer: the packed digits of all chunks (about 6.4 bytes
-/// per activation, 33 MB at 512 × 10240) are built before the parallel
-/// pass, and faer's f32 GEMM amortizes its dequant over long prompts.
+/// it, dequant + faer: the packing of all chunks (about 10 bytes per
+/// activation: `x_q`, the digit planes and the fused digits; 54 MB at
+/// 512 × 10240) is built before the parallel pass, and faer's f32 GEMM
+/// amortizes its dequant over long prompts.
 ///
 /// Measured against dequant + faer, OPT-2.7B shape, 2 threads, alternating
 /// `avblip bench` runs in the same window (prefill seconds):
