@@ -127,7 +127,7 @@ impl FixedX {
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
         let mut p = Self::quantize(x, m, k)?;
         let kp = p.kp;
-        p.digits = zeroed(&DIGIT_BUF, m * DIGITS * kp);
+        p.digits = reused(&DIGIT_BUF, m * DIGITS * kp);
         for i in 0..m {
             let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
             p.top_sum[i] = split_digits(&p.xq[i * k..(i + 1) * k], planes, kp);
@@ -146,7 +146,7 @@ impl FixedX {
             m,
             k,
             kp: k.next_multiple_of(PAD),
-            xq: zeroed(&XQ_BUF, m * k),
+            xq: reused(&XQ_BUF, m * k),
             digits: Vec::new(),
             scale: vec![0.0; m],
             top_sum: vec![0; m],
@@ -169,7 +169,7 @@ impl FixedX {
         // Quad q = 16c + t of a digit plane goes to step c, tile row t.
         let tiles = if m <= FUSED_MAX_M {
             // As u32 columns: one quad of one digit plane each; zeros elsewhere.
-            let mut b = zeroed(&FUSED_BUF, k * 4);
+            let mut b = reused(&FUSED_BUF, k * 4);
             let mut src = [&[][..]; 3 * FUSED_MAX_M];
             for i in 0..m {
                 for d in 0..DIGITS {
@@ -239,15 +239,18 @@ impl FixedX {
 thread_local! {
     /// Per-thread buffers of [`FixedX`] (see [`SpareBuf`]): `x_q`, the digit
     /// planes, the fused B tiles.
-    static XQ_BUF: RefCell<Vec<i32>> = const { RefCell::new(Vec::new()) };
-    static DIGIT_BUF: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
-    static FUSED_BUF: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
+    static XQ_BUF: RefCell<Vec<Vec<i32>>> = const { RefCell::new(Vec::new()) };
+    static DIGIT_BUF: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
+    static FUSED_BUF: RefCell<Vec<Vec<u32>>> = const { RefCell::new(Vec::new()) };
 }
 
-/// `len` zeros in `buf`'s spare vector (a fresh one if it is busy).
-fn zeroed<T: Copy + Default + 'static>(buf: &'static SpareBuf<T>, len: usize) -> Vec<T> {
+/// One of `buf`'s spare vectors (a fresh one if there is none) cut or grown to `len`:
+/// the values a previous call left in it stay, so every writer of these
+/// buffers writes all of its `len` elements (padding included). Zeroing
+/// them first was 7 % of the int8 Q-former's main-thread samples on Zen 4.
+fn reused<T: Copy + Default + 'static>(buf: &'static SpareBuf<T>, len: usize) -> Vec<T> {
     let mut v = take_spare(buf);
-    v.clear();
+    v.truncate(len);
     v.resize(len, T::default());
     v
 }
@@ -295,7 +298,7 @@ avx512_twin!(
 );
 avx512_twin!(
     /// Rounds `row` to `xq` (24-bit fixed point, see the module docs);
-    /// returns the scale `s`, 0 for an all-zero row (whose `xq` is left 0).
+    /// returns the scale `s`, 0 for an all-zero row (whose `xq` is set to 0).
     fn quantize_row(row: &[f32], xq: &mut [i32]) -> f64 = quantize_row_body
 );
 avx512_twin!(
@@ -306,7 +309,7 @@ avx512_twin!(
 
 avx512_twin!(
     /// The [`TileDigits::Fused`] rows from the `3m` digit planes `src`
-    /// (digit-major: `src[d·m + i]`), into the zeroed `b`.
+    /// (digit-major: `src[d·m + i]`), into `b` (every element written).
     fn fuse_digits(src: &[&[u8]], b: &mut [u32]) -> () = fuse_digits_body
 );
 
@@ -321,6 +324,7 @@ fn fuse_digits_body(src: &[&[u8]], b: &mut [u32]) {
             row[c] = if c >= top { v ^ 0x8080_8080 } else { v };
         }
         row[cols] = 0x8080_8080;
+        row[cols + 1..].fill(0);
     }
 }
 
@@ -344,6 +348,7 @@ fn all_finite_body(x: &[f32]) -> bool {
 fn quantize_row_body(row: &[f32], xq: &mut [i32]) -> f64 {
     let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
     if max == 0.0 {
+        xq.fill(0);
         return 0.0; // s = 0, x_q = 0: the outputs are exactly 0.
     }
     let (inv, lim) = (f64::from(QMAX) / f64::from(max), f64::from(QMAX));
@@ -369,6 +374,11 @@ fn split_digits_body(xq: &[i32], planes: &mut [u8], kp: usize) -> i32 {
         let top = q >> 16; // in [-128, 127]
         d2[j] = top as i8 as u8;
         top_sum += top;
+    }
+    // The padding: zeros (the VNNI kernel multiplies d₂'s with 128).
+    let k = xq.len();
+    for plane in [d0, d1, d2] {
+        plane[k..].fill(0);
     }
     top_sum
 }

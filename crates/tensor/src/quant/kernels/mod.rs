@@ -35,25 +35,33 @@ use std::sync::OnceLock;
 
 use crate::quant::format::{QuantError, QuantScheme, Rows};
 
-/// A per-thread packing buffer: taken for one call's packed operands and
-/// handed back when they are dropped, so calls reuse its pages (fresh
+/// Per-thread packing buffers: taken for one call's packed operands and
+/// handed back when they are dropped, so calls reuse their pages (fresh
 /// allocations of a few hundred KB go back to the OS when freed and
-/// page-fault again on the next call).
-pub(crate) type SpareBuf<T> = std::thread::LocalKey<std::cell::RefCell<Vec<T>>>;
+/// page-fault again on the next call). A pool, not one vector: a prompt's
+/// product on fused digits keeps one packing per 5-row chunk alive (7 for
+/// the Q-former's 32 queries, 20 for its 100 frames).
+pub(crate) type SpareBuf<T> = std::thread::LocalKey<std::cell::RefCell<Vec<Vec<T>>>>;
 
-/// Takes `buf`'s vector (empty if it is busy).
+/// Most vectors a [`SpareBuf`] keeps.
+const SPARES: usize = 32;
+
+/// Takes one of `buf`'s vectors (an empty one if there is none or `buf` is busy).
 pub(crate) fn take_spare<T: 'static>(buf: &'static SpareBuf<T>) -> Vec<T> {
-    buf.with(|b| b.try_borrow_mut().map(|mut b| std::mem::take(&mut *b)).unwrap_or_default())
+    buf.with(|b| b.try_borrow_mut().ok().and_then(|mut b| b.pop()).unwrap_or_default())
 }
 
-/// Hands `v` back to `buf` for the next call (skipped if busy, or if `buf`
-/// already holds a larger one).
+/// Hands `v` back to `buf` for the next call (skipped if busy, if `v` has
+/// no allocation, or if `buf` already holds [`SPARES`] vectors).
 pub(crate) fn give_back<T: 'static>(buf: &'static SpareBuf<T>, v: Vec<T>) {
+    if v.capacity() == 0 {
+        return;
+    }
     buf.with(|b| {
         if let Ok(mut b) = b.try_borrow_mut()
-            && b.capacity() < v.capacity()
+            && b.len() < SPARES
         {
-            *b = v;
+            b.push(v);
         }
     });
 }

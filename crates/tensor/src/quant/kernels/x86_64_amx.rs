@@ -268,8 +268,8 @@ impl PackedX {
 }
 
 thread_local! {
-    /// The calling thread's activation buffer, reused across calls.
-    static XBUF: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
+    /// The calling thread's activation buffers, reused across calls.
+    static XBUF: RefCell<Vec<Vec<Line>>> = const { RefCell::new(Vec::new()) };
     /// Per-thread weight panel (A tiles of one `k` chunk).
     static WBUF: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
     /// Per-thread C accumulators of one panel (f32, 16 per line).

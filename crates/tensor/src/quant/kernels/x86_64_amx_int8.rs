@@ -110,7 +110,7 @@ pub(crate) struct FixedTiles {
 
 thread_local! {
     /// The calling thread's digit tiles, reused across calls.
-    static TBUF: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
+    static TBUF: RefCell<Vec<Vec<Line>>> = const { RefCell::new(Vec::new()) };
     /// Per-thread C accumulators of [`gemm_fixed`] (i32, 16 per line).
     static CBUF: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
     /// Per-thread A tiles of one `k` chunk of [`gemm_fixed`].
