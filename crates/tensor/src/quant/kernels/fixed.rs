@@ -41,7 +41,7 @@
 
 use std::cell::RefCell;
 
-use super::{SpareBuf, give_back, take_spare};
+use super::{give_back, take_spare_len};
 
 #[cfg(test)]
 use crate::quant::format::Rows;
@@ -127,7 +127,7 @@ impl FixedX {
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
         let mut p = Self::quantize(x, m, k)?;
         let kp = p.kp;
-        p.digits = reused(&DIGIT_BUF, m * DIGITS * kp);
+        p.digits = take_spare_len(&DIGIT_BUF, m * DIGITS * kp, 0);
         for i in 0..m {
             let planes = &mut p.digits[i * DIGITS * kp..(i + 1) * DIGITS * kp];
             p.top_sum[i] = split_digits(&p.xq[i * k..(i + 1) * k], planes, kp);
@@ -146,7 +146,7 @@ impl FixedX {
             m,
             k,
             kp: k.next_multiple_of(PAD),
-            xq: reused(&XQ_BUF, m * k),
+            xq: take_spare_len(&XQ_BUF, m * k, 0),
             digits: Vec::new(),
             scale: vec![0.0; m],
             top_sum: vec![0; m],
@@ -169,7 +169,7 @@ impl FixedX {
         // Quad q = 16c + t of a digit plane goes to step c, tile row t.
         let tiles = if m <= FUSED_MAX_M {
             // As u32 columns: one quad of one digit plane each; zeros elsewhere.
-            let mut b = reused(&FUSED_BUF, k * 4);
+            let mut b = take_spare_len(&FUSED_BUF, k * 4, 0);
             let mut src = [&[][..]; 3 * FUSED_MAX_M];
             for i in 0..m {
                 for d in 0..DIGITS {
@@ -237,22 +237,11 @@ impl FixedX {
 }
 
 thread_local! {
-    /// Per-thread buffers of [`FixedX`] (see [`SpareBuf`]): `x_q`, the digit
+    /// Per-thread buffers of [`FixedX`] (see [`super::SpareBuf`]): `x_q`, the digit
     /// planes, the fused B tiles.
     static XQ_BUF: RefCell<Vec<Vec<i32>>> = const { RefCell::new(Vec::new()) };
     static DIGIT_BUF: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
     static FUSED_BUF: RefCell<Vec<Vec<u32>>> = const { RefCell::new(Vec::new()) };
-}
-
-/// One of `buf`'s spare vectors (a fresh one if there is none) cut or grown to `len`:
-/// the values a previous call left in it stay, so every writer of these
-/// buffers writes all of its `len` elements (padding included). Zeroing
-/// them first was 7 % of the int8 Q-former's main-thread samples on Zen 4.
-fn reused<T: Copy + Default + 'static>(buf: &'static SpareBuf<T>, len: usize) -> Vec<T> {
-    let mut v = take_spare(buf);
-    v.truncate(len);
-    v.resize(len, T::default());
-    v
 }
 
 impl Drop for FixedX {

@@ -51,6 +51,18 @@ pub(crate) fn take_spare<T: 'static>(buf: &'static SpareBuf<T>) -> Vec<T> {
     buf.with(|b| b.try_borrow_mut().ok().and_then(|mut b| b.pop()).unwrap_or_default())
 }
 
+/// One of `buf`'s vectors ([`take_spare`]) cut or grown to `len`, new
+/// elements `fill`: the values a previous call left in it stay, so every
+/// user writes all `len` elements itself (padding included) and nothing is
+/// zeroed twice. Zeroing them first was 7 % of the int8 Q-former's
+/// main-thread samples on Zen 4.
+pub(crate) fn take_spare_len<T: Clone + 'static>(buf: &'static SpareBuf<T>, len: usize, fill: T) -> Vec<T> {
+    let mut v = take_spare(buf);
+    v.truncate(len);
+    v.resize(len, fill);
+    v
+}
+
 /// Hands `v` back to `buf` for the next call (skipped if busy, if `v` has
 /// no allocation, or if `buf` already holds [`SPARES`] vectors).
 pub(crate) fn give_back<T: 'static>(buf: &'static SpareBuf<T>, v: Vec<T>) {

@@ -78,7 +78,7 @@ use std::sync::OnceLock;
 use rayon::prelude::*;
 
 use super::x86_64_avx512::Avx512Isa;
-use super::{give_back, take_spare};
+use super::{give_back, take_spare_len};
 use crate::quant::format::Rows;
 
 /// Proof that the CPU supports AMX-TILE, AMX-BF16, AVX512-BF16 and the
@@ -291,10 +291,8 @@ pub(super) fn pack_x(isa: AmxIsa, x: &[f32], m: usize, k: usize) -> PackedX {
     assert_eq!(x.len(), m * k, "amx pack_x: x has {} values, shape [{m}, {k}]", x.len());
     let (mbs, kbs) = (m.div_ceil(TILE_ROWS), k.div_ceil(TILE_K));
     let per_block = kbs * 2 * TILE_ROWS;
-    let mut lines = take_spare(&XBUF);
     // Every line is overwritten below (padding rows and k values as zeros).
-    lines.resize(mbs * per_block, ZERO_LINE);
-    lines.truncate(mbs * per_block);
+    let mut lines = take_spare_len(&XBUF, mbs * per_block, ZERO_LINE);
     if per_block > 0 {
         lines.par_chunks_mut(per_block).enumerate().for_each(|(mb, blk)| {
             let rows = TILE_ROWS.min(m - mb * TILE_ROWS);

@@ -65,7 +65,7 @@ use rayon::prelude::*;
 
 use super::fixed::{DIGITS, FixedX, MAX_K, QMAX, TileDigits};
 use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, mask16, transpose16};
-use super::{give_back, take_spare};
+use super::{give_back, take_spare_len};
 use crate::quant::format::Rows;
 
 /// Weight rows per A tile, activation rows per B tile.
@@ -137,10 +137,8 @@ pub(crate) fn pack_fixed(isa: AmxIsa, x: &[f32], m: usize, k: usize) -> Option<F
     }
     let (chunks, steps) = (m.div_ceil(GROUP), k / STEP_K);
     let per_chunk = steps * STEP_LINES;
-    let mut lines = take_spare(&TBUF);
     // Every line is overwritten below (padding rows as zeros).
-    lines.resize(chunks * per_chunk, ZERO_LINE);
-    lines.truncate(chunks * per_chunk);
+    let mut lines = take_spare_len(&TBUF, chunks * per_chunk, ZERO_LINE);
     let mut scale = vec![0.0f64; chunks * GROUP];
     let finite = lines.par_chunks_mut(per_chunk).zip(scale.par_chunks_mut(GROUP)).enumerate().all(|(j, (blk, sc))| {
         let rows = GROUP.min(m - j * GROUP);
