@@ -993,28 +993,60 @@ unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize,
     out
 }
 
+/// `cols[c][r] = rows[r][c]`: a 16 × 16 transpose of i32 in registers
+/// (32-bit, then 64-bit unpacks within 128-bit lanes, then two rounds of
+/// 128-bit lane shuffles), 64 shuffles in all.
+#[target_feature(enable = "avx512f")]
+fn transpose16(rows: [__m512i; 16]) -> [__m512i; 16] {
+    // t[2j], t[2j+1]: rows 2j and 2j+1 interleaved, per 128-bit lane L
+    // columns 4L, 4L+1 (lo) and 4L+2, 4L+3 (hi).
+    let t: [__m512i; 16] = core::array::from_fn(|i| {
+        let (a, b) = (rows[i & !1], rows[i | 1]);
+        if i % 2 == 0 { _mm512_unpacklo_epi32(a, b) } else { _mm512_unpackhi_epi32(a, b) }
+    });
+    // u[4j+q]: lane L holds rows 4j..4j+4 of column 4L + q.
+    let u: [__m512i; 16] = core::array::from_fn(|i| {
+        let (j, q) = (i / 4, i % 4);
+        let (a, b) = (t[4 * j + q / 2], t[4 * j + 2 + q / 2]);
+        if q % 2 == 0 { _mm512_unpacklo_epi64(a, b) } else { _mm512_unpackhi_epi64(a, b) }
+    });
+    // Column 4L + q: lane L of u[q], u[4 + q], u[8 + q], u[12 + q].
+    let mut cols = [_mm512_setzero_si512(); 16];
+    for q in 0..4 {
+        let v0 = _mm512_shuffle_i32x4::<0x44>(u[q], u[4 + q]);
+        let v1 = _mm512_shuffle_i32x4::<0xEE>(u[q], u[4 + q]);
+        let v2 = _mm512_shuffle_i32x4::<0x44>(u[8 + q], u[12 + q]);
+        let v3 = _mm512_shuffle_i32x4::<0xEE>(u[8 + q], u[12 + q]);
+        cols[q] = _mm512_shuffle_i32x4::<0x88>(v0, v2);
+        cols[4 + q] = _mm512_shuffle_i32x4::<0xDD>(v0, v2);
+        cols[8 + q] = _mm512_shuffle_i32x4::<0x88>(v1, v3);
+        cols[12 + q] = _mm512_shuffle_i32x4::<0xDD>(v1, v3);
+    }
+    cols
+}
+
 /// The outputs of 16 weight rows (`r0..r0 + 16`, scales `ws`) from their
-/// fused lane sums: per activation row `i`, its three digit columns and the
-/// offset column gathered across the rows, then, 8 rows per vector,
-/// `dot = d₀ + 2⁸ d₁ + 2¹⁶ (d₂ − offset)` and `(dot · s_i) · ws` in f64,
-/// rounded to f32: `FixedX::finish` of the same integer. Every term and
-/// partial sum is an integer below 2⁵³, so summing them in f64 is exact
+/// fused lane sums: transposed ([`transpose16`]) so that each of the
+/// `3m + 1` columns holds its 16 rows, then per activation row `i`, 8 rows
+/// per vector, `dot = d₀ + 2⁸ d₁ + 2¹⁶ (d₂ − offset)` and `(dot · s_i) · ws`
+/// in f64, rounded to f32: `FixedX::finish` of the same integer. Every term
+/// and partial sum is an integer below 2⁵³, so summing them in f64 is exact
 /// and equals `dot as f64`; `d₂ − offset = Σ q · d₂` fits an i32.
 ///
-/// Measured: the scalar loop it replaces was 9 % of the int8 Q-former's
-/// samples; the Q-former (criterion) went from 42.8 to 34–37 ms.
+/// Measured: the scalar loop it replaced was 9 % of the int8 Q-former's
+/// samples; the Q-former (criterion) went from 42.8 to 34–37 ms (Zen 5).
+/// Gathering the columns (`vpgatherdd`, 3m + 1 per call) instead of the
+/// transpose was 12 % of the fused kernel's time in the Q-former on Zen 4.
 ///
 /// # Safety
 /// `out[i][r0..r0 + 16]` exist for every `i < out.len() <= FUSED_MAX_M`;
 /// `ws.len() == 16`; AVX-512 F present.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&mut [f32]], r0: usize) {
+    // SAFETY: each sums[r] is 16 i32 = 64 bytes.
+    let cols = transpose16(core::array::from_fn(|r| unsafe { _mm512_loadu_si512(sums[r].as_ptr().cast()) }));
+    let column = |c: usize| cols[c];
     let m = out.len();
-    let base = sums.as_ptr().cast::<i32>();
-    let rows = _mm512_setr_epi32(0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240);
-    // SAFETY: lane indices 16r + c < 256 stay inside `sums`.
-    let column =
-        |c: usize| unsafe { _mm512_i32gather_epi32::<4>(_mm512_add_epi32(rows, _mm512_set1_epi32(c as i32)), base) };
     let offset = column(3 * m);
     // SAFETY: ws holds 16 values.
     let w = unsafe {
