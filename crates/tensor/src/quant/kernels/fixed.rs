@@ -176,6 +176,12 @@ impl FixedX {
                     src[d * m + i] = &self.planes(i)[d * kp..d * kp + k];
                 }
             }
+            #[cfg(target_arch = "x86_64")]
+            match super::x86_64_avx512::Avx512Isa::new() {
+                Some(isa) => super::x86_64_avx512::fuse_digits(isa, &src[..3 * m], &mut b),
+                None => fuse_digits(&src[..3 * m], &mut b),
+            }
+            #[cfg(not(target_arch = "x86_64"))]
             fuse_digits(&src[..3 * m], &mut b);
             TileDigits::Fused(b)
         } else {
@@ -790,6 +796,31 @@ mod tests {
             assert_eq!(plain, got, "the AVX-512 and baseline builds differ");
         }
         assert_eq!(&want(&row)[2..8], &[0, 2, 2, 0, -2, -2]);
+    }
+
+    /// The AVX-512 fused-digit layout (a transpose per 64-wide step) has
+    /// the bytes of the scalar loop, for every row count and random planes.
+    #[test]
+    fn fused_digits_avx512_equal_scalar() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let Some(isa) = super::super::x86_64_avx512::Avx512Isa::new() else {
+                eprintln!("skipped: no AVX-512 here");
+                return;
+            };
+            let mut rng = Rng(0x5eed_f05e);
+            for m in 1..=FUSED_MAX_M {
+                for k in [64, 192, 768] {
+                    let planes: Vec<Vec<u8>> =
+                        (0..3 * m).map(|_| (0..k).map(|_| ((rng.next() + 1.0) * 127.99) as u8).collect()).collect();
+                    let src: Vec<&[u8]> = planes.iter().map(|p| &p[..]).collect();
+                    let (mut want, mut got) = (vec![7u32; 4 * k], vec![7u32; 4 * k]);
+                    fuse_digits_body(&src, &mut want);
+                    super::super::x86_64_avx512::fuse_digits(isa, &src, &mut got);
+                    assert_eq!(got, want, "m = {m}, k = {k}");
+                }
+            }
+        }
     }
 
     #[test]

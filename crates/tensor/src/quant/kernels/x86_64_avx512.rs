@@ -1025,6 +1025,48 @@ fn transpose16(rows: [__m512i; 16]) -> [__m512i; 16] {
     cols
 }
 
+/// `fixed::fuse_digits` for planes of `k % 64 == 0` bytes: per 64-wide
+/// step, the `3m` plane vectors (the top digits made unsigned, `xor 0x80`),
+/// the constant column `0x80808080` and zero columns are the 16 rows of a
+/// [`transpose16`], whose columns are the step's 16 tile rows. The same
+/// bytes as the scalar loop (tested), which wrote 4 bytes per store: that
+/// loop was 2.2 % of the int8 Q-former's samples, on the thread that
+/// packs while the other waits.
+///
+/// # Panics
+/// If `src` holds more than 15 planes, not a multiple of 3, or a plane is
+/// not `b.len() / 4` bytes, a multiple of 64.
+pub(super) fn fuse_digits(_isa: Avx512Isa, src: &[&[u8]], b: &mut [u32]) {
+    let (cols, k) = (src.len(), b.len() / 4);
+    assert!(cols < 16 && cols % 3 == 0 && k % 64 == 0, "fuse_digits: {cols} planes of {k}");
+    assert!(src.iter().all(|p| p.len() == k), "fuse_digits: planes of {k} bytes");
+    // SAFETY: the token proves AVX-512 F; the loads stay in the planes
+    // (64c + 64 <= k) and the stores in `b` (256c + 256 <= 4k).
+    unsafe { fuse_digits_avx512(src, b) }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
+    let (cols, k) = (src.len(), b.len() / 4);
+    let top = cols / 3 * 2; // the d₂ planes start here
+    let (flip, zero) = (_mm512_set1_epi32(0x8080_8080u32 as i32), _mm512_setzero_si512());
+    for c in 0..k / 64 {
+        let rows: [__m512i; 16] = core::array::from_fn(|j| match j {
+            _ if j < cols => {
+                // SAFETY: bytes 64c..64c + 64 of plane j exist (the caller's checks).
+                let v = unsafe { _mm512_loadu_si512(src[j].as_ptr().add(64 * c).cast()) };
+                if j >= top { _mm512_xor_si512(v, flip) } else { v }
+            }
+            _ if j == cols => flip,
+            _ => zero,
+        });
+        for (t, v) in transpose16(rows).into_iter().enumerate() {
+            // SAFETY: tile row 16c + t is b[256c + 16t ..+ 16].
+            unsafe { _mm512_storeu_si512(b.as_mut_ptr().add(256 * c + 16 * t).cast(), v) };
+        }
+    }
+}
+
 /// The outputs of 16 weight rows (`r0..r0 + 16`, scales `ws`) from their
 /// fused lane sums: transposed ([`transpose16`]) so that each of the
 /// `3m + 1` columns holds its 16 rows, then per activation row `i`, 8 rows
