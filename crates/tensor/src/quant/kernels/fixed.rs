@@ -305,6 +305,8 @@ avx512_twin!(
 avx512_twin!(
     /// The [`TileDigits::Fused`] rows from the `3m` digit planes `src`
     /// (digit-major: `src[d·m + i]`), into `b` (every element written).
+    /// The twin of `x86_64_avx512::fuse_digits`, which `with_tile_digits`
+    /// runs where the CPU has AVX-512.
     fn fuse_digits(src: &[&[u8]], b: &mut [u32]) -> () = fuse_digits_body
 );
 

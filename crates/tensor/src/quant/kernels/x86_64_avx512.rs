@@ -1078,7 +1078,8 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
 /// Measured: the scalar loop it replaced was 9 % of the int8 Q-former's
 /// samples; the Q-former (criterion) went from 42.8 to 34–37 ms (Zen 5).
 /// Gathering the columns (`vpgatherdd`, 3m + 1 per call) instead of the
-/// transpose was 12 % of the fused kernel's time in the Q-former on Zen 4.
+/// transpose: 5.8 % of criterion qformer-int8's samples on Zen 4 (2.2 %
+/// with it), against 40 % in the fused kernel.
 ///
 /// # Safety
 /// `out[i][r0..r0 + 16]` exist for every `i < out.len() <= FUSED_MAX_M`;
@@ -1087,16 +1088,15 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
 unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&mut [f32]], r0: usize) {
     // SAFETY: each sums[r] is 16 i32 = 64 bytes.
     let cols = transpose16(core::array::from_fn(|r| unsafe { _mm512_loadu_si512(sums[r].as_ptr().cast()) }));
-    let column = |c: usize| cols[c];
     let m = out.len();
-    let offset = column(3 * m);
+    let offset = cols[3 * m];
     // SAFETY: ws holds 16 values.
     let w = unsafe {
         [_mm512_cvtps_pd(_mm256_loadu_ps(ws.as_ptr())), _mm512_cvtps_pd(_mm256_loadu_ps(ws.as_ptr().add(8)))]
     };
     for (i, o) in out.iter_mut().enumerate() {
-        let (d0, d1) = (column(i), column(m + i));
-        let d2 = _mm512_sub_epi32(column(2 * m + i), offset);
+        let (d0, d1) = (cols[i], cols[m + i]);
+        let d2 = _mm512_sub_epi32(cols[2 * m + i], offset);
         let si = _mm512_set1_pd(xp.scale(i));
         for (h, wh) in w.iter().enumerate() {
             let half = |v: __m512i| {
