@@ -3,11 +3,12 @@
 //! For every query row `i` and head `h`:
 //! `out[i, h] = Σ_j softmax_j(scale · q[i,h]·k[j,h] + key_bias[j]) · v[j,h]`,
 //! over the keys `j` the mask allows. Below [`GEMM_MIN_LQ`] query rows (decode,
-//! beams, the Q-former's 32 queries) the softmax is computed in one pass over
+//! beams, short prompts) the softmax is computed in one pass over
 //! the keys (running max and sum, rescaling the accumulator when the max
 //! grows, once per block of 64 keys), so no `[Lq, Lk]` score matrix is built
-//! and K/V are read straight from the cache. From [`GEMM_MIN_LQ`] rows (long
-//! prefills) each head is two faer GEMMs around a row softmax.
+//! and K/V are read straight from the cache. From [`GEMM_MIN_LQ`] rows (the
+//! Q-former's 32 queries, prefills) each head is two faer GEMMs around a row
+//! softmax.
 //!
 //! Layout: `q` is `[lq, heads·head_dim]`, `k` and `v` are `[lk, heads·head_dim]`
 //! (rows of the KV cache), `out` is `[lq, heads·head_dim]`, all row-major, head
@@ -22,9 +23,15 @@ const KEY_BLOCK: usize = 64;
 
 /// Query rows from which attention runs per head as two GEMMs (scores
 /// `Q_h·K_hᵀ`, softmax, `P·V_h`) rather than the fused online-softmax loop:
-/// long prefills, where the fused loop's per-(query, key block) work is
-/// latency-bound and faer's packed products are several times faster.
-pub const GEMM_MIN_LQ: usize = 64;
+/// prefills and the Q-former's 32 queries, where the fused loop's
+/// per-(query, key block) work is latency-bound and faer's packed products
+/// are faster.
+///
+/// Was 64. At 16, perf of criterion qformer-int8 (Zen 4, 12 heads × 64,
+/// 32 queries over 32 and 100 keys): attention 4.5 % of the samples in the
+/// fused loop, 2.1 % as GEMMs (softmax 0.8 %); wall clock, alternating, 5
+/// rounds on a noisy host: 115 76 94 76 86 ms at 64, 83 81 77 72 63 at 16.
+pub const GEMM_MIN_LQ: usize = 16;
 
 /// Which keys each query may see, and additive key biases.
 #[derive(Clone, Copy, Debug, Default)]

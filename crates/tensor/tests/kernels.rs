@@ -242,6 +242,9 @@ fn gemm_attention_matches_reference_and_is_thread_invariant() {
         (70, 90, 3, 16, true, false, 50),
         (64, 64, 2, 16, false, true, 64),
         (100, 37, 2, 64, false, false, 10),
+        // The Q-former's self- and cross-attention (32 queries, 12 × 64).
+        (32, 32, 12, 64, false, true, 0),
+        (32, 100, 12, 64, false, false, 0),
     ] {
         let w = heads * d;
         let (q, k, v) = (rng.vec(lq * w), rng.vec(lk * w), rng.vec(lk * w));
