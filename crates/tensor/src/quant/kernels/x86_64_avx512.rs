@@ -963,6 +963,17 @@ const FUSED_PF_BYTES: usize = 256;
 /// to all lanes: `vpdpbusd` adds `Σ_{j<4} digit[j] · q[j]` to every
 /// column, the weights as the signed operand.
 ///
+/// Prefetch: each row [`FUSED_PF_BYTES`] ahead into L1, and for `RB > 1`
+/// the next block of `RB` rows (`RB` lines per step, in address order) into
+/// L2. Without the second, on Zen 4 the 16 row streams kept the kernel at
+/// 55–67 % of one `vpdpbusd` per cycle when the weights came from DRAM
+/// (91–102 % from L3), although one row streams 2–3 times the bytes it
+/// needs. Measured on Zen 4, 2 threads, one binary with the next-block
+/// prefetch switched, alternating: `avblip bench` OPT-2.7B int8, 5 beams,
+/// 5.93 6.27 6.78 6.89 6.22 6.58 against 5.69 5.77 5.86 6.29 5.77 6.03
+/// tok/s; criterion qformer-int8 47.8 43.0 42.6 against 52.6 46.3 54.3 ms;
+/// a 64-token prefill 1.505 1.437 1.348 against 1.524 1.566 1.526 s.
+///
 /// # Safety
 /// `w..w + RB·k` and `b..b + 256·steps` readable, `steps · 64 == k`;
 /// AVX-512 F/BW and VNNI present.
@@ -983,6 +994,13 @@ unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize,
         for r in 0..RB {
             // A prefetch is a hint: it never faults, any address is fine.
             _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(r * k + 64 * c + FUSED_PF_BYTES).cast());
+        }
+        if RB > 1 {
+            // The next block (rows RB..2RB) into L2, in address order: RB
+            // lines per step cover it by this block's end.
+            for j in 0..RB {
+                _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(RB * k + (c * RB + j) * 64).cast());
+            }
         }
     }
     let mut out = [[0; 16]; RB];
