@@ -5,7 +5,7 @@
 //! paths; only the int8 / int4 prefill GEMM runs on the tiles. On CPUs with
 //! AMX-INT8, per-channel int8 (decode beams and prefill) runs on the
 //! fixed-point kernels of `x86_64_amx_int8.rs` instead, which share this
-//! file's tile plumbing (`Tiles`, `Line`, `transpose16`).
+//! file's tile plumbing (`Tiles`, `Line`).
 //!
 //! # Roles
 //! `tdpbf16ps C, A, B` computes `C[16][16] += A[16][32] · B[32][16]` (bf16
@@ -77,7 +77,7 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::x86_64_avx512::Avx512Isa;
+use super::x86_64_avx512::{Avx512Isa, transpose16};
 use super::{give_back, take_spare_len};
 use crate::quant::format::Rows;
 
@@ -302,56 +302,6 @@ pub(super) fn pack_x(isa: AmxIsa, x: &[f32], m: usize, k: usize) -> PackedX {
         });
     }
     PackedX { lines, m, k, mbs, kbs }
-}
-
-/// `vpermt2d` indices of the 4 butterfly stages of [`transpose16`]: for
-/// block size `b`, row `i` (bit `b` clear) keeps its columns with bit `b`
-/// clear and takes row `i + b`'s columns `c - b` for the others; row
-/// `i + b` takes row `i`'s columns `c + b`, keeps the others.
-const fn butterfly_idx(b: usize, upper: bool) -> [i32; 16] {
-    let mut idx = [0i32; 16];
-    let mut c = 0;
-    while c < 16 {
-        let keep = (c & b == 0) != upper;
-        idx[c] = match (upper, keep) {
-            (false, true) => c as i32,
-            (false, false) => (16 + c - b) as i32,
-            (true, true) => (16 + c) as i32,
-            (true, false) => (c + b) as i32,
-        };
-        c += 1;
-    }
-    idx
-}
-
-static BUTTERFLY: [[[i32; 16]; 2]; 4] = [
-    [butterfly_idx(8, false), butterfly_idx(8, true)],
-    [butterfly_idx(4, false), butterfly_idx(4, true)],
-    [butterfly_idx(2, false), butterfly_idx(2, true)],
-    [butterfly_idx(1, false), butterfly_idx(1, true)],
-];
-
-/// Transposes a 16×16 matrix of 32-bit lanes held as 16 row vectors
-/// (4 stages of 16 `vpermt2d`, swapping off-diagonal blocks of 8, 4, 2, 1).
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
-#[inline]
-pub(super) fn transpose16(r: &mut [__m512i; 16]) {
-    for (stage, b) in [8usize, 4, 2, 1].into_iter().enumerate() {
-        // SAFETY: each index table is 16 readable i32.
-        let (lo, hi) = unsafe {
-            (
-                _mm512_loadu_si512(BUTTERFLY[stage][0].as_ptr().cast()),
-                _mm512_loadu_si512(BUTTERFLY[stage][1].as_ptr().cast()),
-            )
-        };
-        for i in 0..16 {
-            if i & b == 0 {
-                let (a, c) = (r[i], r[i + b]);
-                r[i] = _mm512_permutex2var_epi32(a, lo, c);
-                r[i + b] = _mm512_permutex2var_epi32(a, hi, c);
-            }
-        }
-    }
 }
 
 /// Packs one 16-row block of activations (`x.len() / k <= 16` rows; the

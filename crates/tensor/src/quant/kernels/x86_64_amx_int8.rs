@@ -64,7 +64,8 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::fixed::{DIGITS, FixedX, MAX_K, QMAX, TileDigits};
-use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, mask16, transpose16};
+use super::x86_64_amx::{AmxIsa, Line, TileConfig, Tiles, ZERO_LINE, mask16};
+use super::x86_64_avx512::transpose16;
 use super::{give_back, take_spare_len};
 use crate::quant::format::Rows;
 

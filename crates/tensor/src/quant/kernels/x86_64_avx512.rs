@@ -1011,15 +1011,21 @@ unsafe fn dot_rows_fused<const RB: usize>(b: *const u32, steps: usize, k: usize,
     out
 }
 
-/// `cols[c][r] = rows[r][c]`: a 16 × 16 transpose of i32 in registers
-/// (32-bit, then 64-bit unpacks within 128-bit lanes, then two rounds of
-/// 128-bit lane shuffles), 64 shuffles in all.
+/// Transposes a 16×16 matrix of 32-bit lanes held as 16 row vectors, in
+/// place: 32-bit, then 64-bit unpacks within 128-bit lanes, then two
+/// rounds of 128-bit lane shuffles (64 shuffles, no index tables). Shared
+/// by the fused-digit kernels here and the AMX packings.
+///
+/// Against the `vpermt2d` butterfly it replaced (the AMX file's, 4 stages
+/// of 16 with index tables), criterion qformer-int8 on Zen 4, alternating:
+/// 52.4 59.3 50.7 53.1 ms against 54.7 59.4 54.3 55.8 ms.
 #[target_feature(enable = "avx512f")]
-fn transpose16(rows: [__m512i; 16]) -> [__m512i; 16] {
-    // t[2j], t[2j+1]: rows 2j and 2j+1 interleaved, per 128-bit lane L
+#[inline]
+pub(super) fn transpose16(r: &mut [__m512i; 16]) {
+    // t[2j], t[2j+1]: rows 2j and 2j+1 interleaved; per 128-bit lane L,
     // columns 4L, 4L+1 (lo) and 4L+2, 4L+3 (hi).
     let t: [__m512i; 16] = core::array::from_fn(|i| {
-        let (a, b) = (rows[i & !1], rows[i | 1]);
+        let (a, b) = (r[i & !1], r[i | 1]);
         if i % 2 == 0 { _mm512_unpacklo_epi32(a, b) } else { _mm512_unpackhi_epi32(a, b) }
     });
     // u[4j+q]: lane L holds rows 4j..4j+4 of column 4L + q.
@@ -1029,18 +1035,16 @@ fn transpose16(rows: [__m512i; 16]) -> [__m512i; 16] {
         if q % 2 == 0 { _mm512_unpacklo_epi64(a, b) } else { _mm512_unpackhi_epi64(a, b) }
     });
     // Column 4L + q: lane L of u[q], u[4 + q], u[8 + q], u[12 + q].
-    let mut cols = [_mm512_setzero_si512(); 16];
     for q in 0..4 {
         let v0 = _mm512_shuffle_i32x4::<0x44>(u[q], u[4 + q]);
         let v1 = _mm512_shuffle_i32x4::<0xEE>(u[q], u[4 + q]);
         let v2 = _mm512_shuffle_i32x4::<0x44>(u[8 + q], u[12 + q]);
         let v3 = _mm512_shuffle_i32x4::<0xEE>(u[8 + q], u[12 + q]);
-        cols[q] = _mm512_shuffle_i32x4::<0x88>(v0, v2);
-        cols[4 + q] = _mm512_shuffle_i32x4::<0xDD>(v0, v2);
-        cols[8 + q] = _mm512_shuffle_i32x4::<0x88>(v1, v3);
-        cols[12 + q] = _mm512_shuffle_i32x4::<0xDD>(v1, v3);
+        r[q] = _mm512_shuffle_i32x4::<0x88>(v0, v2);
+        r[4 + q] = _mm512_shuffle_i32x4::<0xDD>(v0, v2);
+        r[8 + q] = _mm512_shuffle_i32x4::<0x88>(v1, v3);
+        r[12 + q] = _mm512_shuffle_i32x4::<0xDD>(v1, v3);
     }
-    cols
 }
 
 /// `fixed::fuse_digits` for planes of `k % 64 == 0` bytes: per 64-wide
@@ -1069,7 +1073,7 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
     let top = cols / 3 * 2; // the d₂ planes start here
     let (flip, zero) = (_mm512_set1_epi32(0x8080_8080u32 as i32), _mm512_setzero_si512());
     for c in 0..k / 64 {
-        let rows: [__m512i; 16] = core::array::from_fn(|j| match j {
+        let mut rows: [__m512i; 16] = core::array::from_fn(|j| match j {
             _ if j < cols => {
                 // SAFETY: bytes 64c..64c + 64 of plane j exist (the caller's checks).
                 let v = unsafe { _mm512_loadu_si512(src[j].as_ptr().add(64 * c).cast()) };
@@ -1078,7 +1082,8 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
             _ if j == cols => flip,
             _ => zero,
         });
-        for (t, v) in transpose16(rows).into_iter().enumerate() {
+        transpose16(&mut rows);
+        for (t, v) in rows.into_iter().enumerate() {
             // SAFETY: tile row 16c + t is b[256c + 16t ..+ 16].
             unsafe { _mm512_storeu_si512(b.as_mut_ptr().add(256 * c + 16 * t).cast(), v) };
         }
@@ -1105,7 +1110,8 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&mut [f32]], r0: usize) {
     // SAFETY: each sums[r] is 16 i32 = 64 bytes.
-    let cols = transpose16(core::array::from_fn(|r| unsafe { _mm512_loadu_si512(sums[r].as_ptr().cast()) }));
+    let mut cols: [__m512i; 16] = core::array::from_fn(|r| unsafe { _mm512_loadu_si512(sums[r].as_ptr().cast()) });
+    transpose16(&mut cols);
     let m = out.len();
     let offset = cols[3 * m];
     // SAFETY: ws holds 16 values.
@@ -1311,6 +1317,42 @@ pub(super) fn gemv_fixed_i4(isa: Avx512Isa, xp: &FixedI4, w: Rows<'_>, out: &mut
             };
             for (v, a) in v.iter_mut().zip(acc) {
                 *v = xp.finish(i, a);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// [`transpose16`] moves lane `c` of row `r` to lane `r` of row `c`.
+    #[test]
+    fn transpose16_transposes() {
+        if Avx512Isa::new().is_none() {
+            eprintln!("skipped: no AVX-512 here");
+            return;
+        }
+        #[target_feature(enable = "avx512f")]
+        fn run() -> [[i32; 16]; 16] {
+            let mut r: [__m512i; 16] = core::array::from_fn(|i| {
+                let row: [i32; 16] = core::array::from_fn(|c| (16 * i + c) as i32);
+                // SAFETY: `row` is 16 i32.
+                unsafe { _mm512_loadu_si512(row.as_ptr().cast()) }
+            });
+            transpose16(&mut r);
+            let mut out = [[0; 16]; 16];
+            for (o, v) in out.iter_mut().zip(r) {
+                // SAFETY: `o` is 16 i32.
+                unsafe { _mm512_storeu_si512(o.as_mut_ptr().cast(), v) };
+            }
+            out
+        }
+        // SAFETY: AVX-512 F was detected above.
+        let out = unsafe { run() };
+        for (c, row) in out.iter().enumerate() {
+            for (r, &v) in row.iter().enumerate() {
+                assert_eq!(v, (16 * r + c) as i32, "row {c} lane {r}");
             }
         }
     }
