@@ -54,14 +54,108 @@ pub fn layer_norm_ref(x: &mut [f32], d: usize, gamma: Option<&[f32]>, beta: Opti
 }
 
 /// Exact (erf) GELU, `0.5·x·(1 + erf(x/√2))`, as `torch.nn.functional.gelu`
-/// with `approximate="none"` and HF's `ACT2FN["gelu"]`.
+/// with `approximate="none"` and HF's `ACT2FN["gelu"]`, in f32 without a
+/// per-value libm call, so the loop vectorizes ([`gelu_one`] has the formulas).
+///
+/// Accuracy against the f64 formula ([`gelu_ref`] before its rounding to
+/// f32), measured on every 97th f32 in [−20, 20] by the test
+/// `gelu_is_within_its_bound` (its bounds in brackets): 1.06 ulp on
+/// [−0.5, 1] and 1.01 above 1 [1.25], 2.54 ulp on [−1, −0.5] [3]. Below −1,
+/// where |GELU| < 0.16, the error stays under 4.0·10⁻⁸ absolute [5·10⁻⁸]
+/// while its relative size grows: exp's argument −x²/2 carries an f32
+/// rounding. PyTorch's own CPU kernel evaluates erf with a 1.5·10⁻⁷ absolute
+/// error (Abramowitz–Stegun 7.1.26).
+///
+/// Every operation is an IEEE one (the fused multiply-adds are `mul_add`),
+/// so the AVX-512 and AVX2 builds return the portable build's bits (tested).
+///
+/// Measured (int8 Q-former forward, 12 layers × 32 × 3072 values, 2 threads,
+/// Zen 4): per-value `libm::erf` in f64 took 6.2 ms of 66, and perf counted
+/// 3.7 % of the samples in it; this loop has 1.6 %, and criterion
+/// qformer-int8 read 59.5 / 58.2 / 49.9 / 50.5 ms against 65.0 / 62.8 / 54.0
+/// / 56.1 ms before (alternating).
 pub fn gelu(x: &mut [f32]) {
-    x.par_chunks_mut(4096).for_each(|c| {
-        for v in c {
-            let t = *v as f64;
-            *v = (0.5 * t * (1.0 + libm::erf(t * std::f64::consts::FRAC_1_SQRT_2))) as f32;
+    x.par_chunks_mut(GELU_CHUNK).for_each(gelu_chunk);
+}
+
+/// Values per GELU task.
+const GELU_CHUNK: usize = 4096;
+
+/// [`gelu`] of one chunk, built for the widest vectors this CPU has.
+fn gelu_chunk(c: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512(c: &mut [f32]) {
+            gelu_portable(c)
         }
-    });
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(c: &mut [f32]) {
+            gelu_portable(c)
+        }
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512 F (which implies AVX2 and FMA) was detected on this CPU.
+            return unsafe { avx512(c) };
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA were detected on this CPU.
+            return unsafe { avx2(c) };
+        }
+    }
+    gelu_portable(c)
+}
+
+/// [`gelu`] of a slice on one thread, in the baseline build (public for the
+/// test that holds the vector builds to its bits).
+#[inline(always)]
+pub fn gelu_portable(c: &mut [f32]) {
+    for v in c {
+        *v = gelu_one(*v);
+    }
+}
+
+/// `R(u)`, lowest degree first (weights-tools/avblip_tools/fit_gelu.py, C = 0.5).
+const GELU_R: [f32; 13] = [
+    -1.0900371,
+    0.49286214,
+    -0.078629605,
+    -0.035808023,
+    0.02095497,
+    0.0010148912,
+    -0.005766792,
+    0.0022931818,
+    0.00072322186,
+    -0.0011022033,
+    0.00023756435,
+    0.0002094502,
+    -9.883362e-05,
+];
+/// `P(s)`, lowest degree first (weights-tools/avblip_tools/fit_gelu.py, s ≤ 1.0).
+const GELU_P: [f32; 7] =
+    [0.3989423, -0.06649038, 0.00997355, -0.0011872889, 0.00011532113, -9.274743e-06, 5.3737807e-07];
+
+/// GELU of one value, branch-free so loops over slices vectorize. With
+/// `a = |x|`, both formulas are fitted by weights-tools/avblip_tools/fit_gelu.py:
+/// - `|x| ≤ 1`: `x/2 + s·P(s)`, `s = x²`, `P(s) = erf(x/√2)/(2x)` (degree 6);
+/// - otherwise `max(x, 0) − a·Q(a)` with `Q(a) = Φ(−a) = t·exp(−a²/2 + R(u))`,
+///   `t = 1/(1 + a/2)`, `u = 2t − 1 = (1 − a/2)/(1 + a/2)` (degree 12 in u,
+///   the Chebyshev erfc shape: u runs over (−1, 1] as a runs over [0, ∞)).
+///
+/// NaN stays NaN, +∞ gives +∞ and −∞ gives NaN, as the f64 formula does.
+#[inline(always)]
+fn gelu_one(x: f32) -> f32 {
+    let s = x * x;
+    let near = s.mul_add(GELU_P.iter().rev().fold(0.0f32, |p, &c| p.mul_add(s, c)), 0.5 * x);
+    let a = x.abs();
+    let h = 0.5 * a;
+    let u = (1.0 - h) / (1.0 + h);
+    let t = u.mul_add(0.5, 0.5);
+    let r = GELU_R.iter().rev().fold(0.0f32, |r, &c| r.mul_add(u, c));
+    let q = t * exp_f32((-h).mul_add(a, r));
+    let relu = if x > 0.0 { x } else { 0.0 };
+    let far = (-a).mul_add(q, relu);
+    let y = if a <= 1.0 { near } else { far };
+    if x == f32::INFINITY { x } else { y }
 }
 
 /// Reference twin of [`gelu`] on one value.
@@ -123,14 +217,17 @@ pub fn exp_f32(x: f32) -> f32 {
     let under = x < -87.336_55;
     let x = x.clamp(-87.336_55, 88.376_26);
     // Round x·log2(e) to the nearest integer with the 1.5·2^23 trick (vectorizes without SSE4.1).
-    let n = (x * LOG2E + 12_582_912.0) - 12_582_912.0;
+    let shifted = x * LOG2E + 12_582_912.0;
+    let n = shifted - 12_582_912.0;
     let r = x - n * C1 - n * C2;
     let z = r * r;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
         * r
         + 5e-1;
     let y = p * z + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2^n from the shifted value's low mantissa bits, which hold n: `n as i32`
+    // would be a saturating conversion, and LLVM does that one lane at a time.
+    let scale = f32::from_bits(shifted.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23);
     if under { 0.0 } else { y * scale }
 }
 

@@ -297,8 +297,57 @@ fn rowwise_kernels_match_reference() {
         let mut got = x.clone();
         pool.install(|| gelu(&mut got));
         let want: Vec<f32> = x.iter().map(|&v| gelu_ref(v)).collect();
-        assert_close(&got, &want, 0.0, 0.0, &format!("gelu {rows}x{d}"));
+        assert_close(&got, &want, 4e-8, 4e-7, &format!("gelu {rows}x{d}"));
     }
+}
+
+/// The f64 GELU, not rounded: what [`gelu`]'s documented bound is measured against.
+fn gelu_f64(x: f32) -> f64 {
+    let t = x as f64;
+    0.5 * t * (1.0 + libm::erf(t * std::f64::consts::FRAC_1_SQRT_2))
+}
+
+/// The spacing of f32 values at `|v|` (the size of one unit in the last place).
+fn ulp_at(v: f64) -> f64 {
+    let w = (v.abs() as f32).max(f32::MIN_POSITIVE);
+    (f32::from_bits(w.to_bits() + 1) - w) as f64
+}
+
+#[test]
+fn gelu_is_within_its_bound() {
+    // Every 97th f32 in [−20, 20], both signs, through the pool (the widest
+    // vector build this CPU has) and through the baseline build.
+    let top = 20.0f32.to_bits();
+    let x: Vec<f32> = (0..=top).step_by(97).flat_map(|b| [f32::from_bits(b), -f32::from_bits(b)]).collect();
+    let pool = ThreadPool::new(2).unwrap();
+    let mut got = x.clone();
+    pool.install(|| gelu(&mut got));
+    let mut portable = x.clone();
+    gelu_portable(&mut portable);
+    let same = got.iter().zip(&portable).filter(|(a, b)| a.to_bits() == b.to_bits()).count();
+    assert_eq!(same, x.len(), "the vector builds must return the portable build's bits");
+    // Measured on this sample: 3.98e-8 absolute below −1, 2.54 ulp on
+    // [−1, −0.5], 1.06 on [−0.5, 1] and 1.01 above.
+    for (&xi, &g) in x.iter().zip(&got) {
+        let want = gelu_f64(xi);
+        let err = (g as f64 - want).abs();
+        let ok = if xi < -1.0 {
+            err <= 5e-8
+        } else if xi < -0.5 {
+            err <= 3.0 * ulp_at(want)
+        } else {
+            err <= 1.25 * ulp_at(want)
+        };
+        assert!(ok, "gelu({xi:e}) = {g:e}, want {want:e}: off by {err:e} ({} ulp)", err / ulp_at(want));
+    }
+    // Far out the result is max(x, 0) up to the tail's underflow; the specials
+    // behave as the f64 formula does.
+    let mut v = [f32::MAX, -f32::MAX, 1e30, -1e30, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, 0.0, -0.0];
+    gelu(&mut v);
+    assert_eq!(&v[..4], &[f32::MAX, 0.0, 1e30, 0.0]);
+    assert_eq!(v[4], f32::INFINITY);
+    assert!(v[5].is_nan() && v[6].is_nan(), "gelu(−∞) and gelu(NaN) are NaN, as 0.5·x·(1 + erf) is");
+    assert_eq!(&v[7..], &[0.0, 0.0]);
 }
 
 #[test]
