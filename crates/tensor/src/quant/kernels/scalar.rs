@@ -7,8 +7,9 @@
 //! * group-wise int: `out[r] = Σ_g s[r][g] · (Σ_{j in g} q[r][j] · x[j])`
 //!
 //! Sums run left to right in f32. The SIMD kernels use the same grouping
-//! (per-group partial sums, then the scale) but split each sum over vector
-//! lanes, so they agree up to f32 summation-order rounding.
+//! (per-group partial sums, then the scale; AVX-512 with groups of 32 scales
+//! each block's weights first instead) but split each sum over vector
+//! lanes, so they agree up to f32 rounding.
 
 use crate::quant::format::{INT4_BLOCK, Rows};
 use half::{bf16, f16};

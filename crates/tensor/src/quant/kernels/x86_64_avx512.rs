@@ -408,7 +408,37 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
     let ng = k / g;
     let next = w.wrapping_add(PF_BLOCKS * RR * k / 2);
     let mut tot = [[_mm512_setzero_ps(); RR]; MX];
-    for gi in 0..ng {
+    if g == 32 {
+        // One block per group: the weights are scaled once, then go
+        // straight into the sums of every activation row (2 FMAs per row
+        // and block, against 3 for per-group partial sums). Zen 4, 2
+        // threads, 5 rows (int4-g32 beams), alternating: criterion 2560²
+        // 5.76–5.94 GiB/s against 3.33–4.37; `avblip bench` OPT-2.7B,
+        // 5 beams, 2.63 / 2.89 / 3.63 tok/s against 2.07 / 2.20 / 2.62.
+        for b in 0..ng {
+            if k / 2 < PF_MAX_ROW_BYTES {
+                prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
+            }
+            let mut xv = [[_mm512_setzero_ps(); 2]; MX];
+            for i in 0..MX {
+                // SAFETY: block b < k / 32: inside every x[i].
+                xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
+            }
+            for r in 0..RR {
+                // SAFETY: block b of row r < RR, and its scale (r * ng + b < RR * ng).
+                let (lo, hi, sv) = unsafe {
+                    let (lo, hi) = load_i4_block(w.add(r * k / 2 + 16 * b), lut);
+                    (lo, hi, _mm512_set1_ps(*s.add(r * ng + b)))
+                };
+                let (lo, hi) = (_mm512_mul_ps(lo, sv), _mm512_mul_ps(hi, sv));
+                for i in 0..MX {
+                    tot[i][r] = _mm512_fmadd_ps(lo, xv[i][0], tot[i][r]);
+                    tot[i][r] = _mm512_fmadd_ps(hi, xv[i][1], tot[i][r]);
+                }
+            }
+        }
+    }
+    for gi in (0..ng).filter(|_| g != 32) {
         let mut acc = [[_mm512_setzero_ps(); RR]; MX];
         for b in gi * g / 32..(gi + 1) * g / 32 {
             if k / 2 < PF_MAX_ROW_BYTES {
