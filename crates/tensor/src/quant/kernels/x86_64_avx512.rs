@@ -390,7 +390,8 @@ unsafe fn dot_rows_i4<const RR: usize, const MX: usize>(
 }
 
 /// Group-wise int4, `g % 32 == 0`. One accumulator per (row, x row) and
-/// group, to fit `RR = 4, MX = 2` in the 32 vector registers.
+/// group, to fit `RR = 4, MX = 2` in the 32 vector registers; with `g = 32`
+/// the block's weights are scaled instead and added straight into the sums.
 ///
 /// # Safety
 /// Each `x[i]..x[i]+k`, `w..w+RR*k/2` and `s..s+RR*(k/g)` (scales as f32)
@@ -437,33 +438,34 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
                 }
             }
         }
-    }
-    for gi in (0..ng).filter(|_| g != 32) {
-        let mut acc = [[_mm512_setzero_ps(); RR]; MX];
-        for b in gi * g / 32..(gi + 1) * g / 32 {
-            if k / 2 < PF_MAX_ROW_BYTES {
-                prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
-            }
-            // SAFETY: block b < k / 32: inside every x[i] and every row.
-            let mut xv = [[_mm512_setzero_ps(); 2]; MX];
-            for i in 0..MX {
-                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
-            }
-            for r in 0..RR {
-                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                let (lo, hi) = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b), lut) };
+    } else {
+        for gi in 0..ng {
+            let mut acc = [[_mm512_setzero_ps(); RR]; MX];
+            for b in gi * g / 32..(gi + 1) * g / 32 {
+                if k / 2 < PF_MAX_ROW_BYTES {
+                    prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
+                }
+                // SAFETY: block b < k / 32: inside every x[i] and every row.
+                let mut xv = [[_mm512_setzero_ps(); 2]; MX];
                 for i in 0..MX {
-                    acc[i][r] = _mm512_fmadd_ps(lo, xv[i][0], acc[i][r]);
-                    acc[i][r] = _mm512_fmadd_ps(hi, xv[i][1], acc[i][r]);
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
+                }
+                for r in 0..RR {
+                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                    let (lo, hi) = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b), lut) };
+                    for i in 0..MX {
+                        acc[i][r] = _mm512_fmadd_ps(lo, xv[i][0], acc[i][r]);
+                        acc[i][r] = _mm512_fmadd_ps(hi, xv[i][1], acc[i][r]);
+                    }
                 }
             }
-        }
-        for r in 0..RR {
-            // SAFETY: r * ng + gi < RR * ng.
-            let sv = _mm512_set1_ps(unsafe { *s.add(r * ng + gi) });
-            for i in 0..MX {
-                tot[i][r] = _mm512_fmadd_ps(acc[i][r], sv, tot[i][r]);
+            for r in 0..RR {
+                // SAFETY: r * ng + gi < RR * ng.
+                let sv = _mm512_set1_ps(unsafe { *s.add(r * ng + gi) });
+                for i in 0..MX {
+                    tot[i][r] = _mm512_fmadd_ps(acc[i][r], sv, tot[i][r]);
+                }
             }
         }
     }
