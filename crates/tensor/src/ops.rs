@@ -75,14 +75,57 @@ pub fn layer_norm_ref(x: &mut [f32], d: usize, gamma: Option<&[f32]>, beta: Opti
 /// qformer-int8 read 59.5 / 58.2 / 49.9 / 50.5 ms against 65.0 / 62.8 / 54.0
 /// / 56.1 ms before (alternating).
 pub fn gelu(x: &mut [f32]) {
-    x.par_chunks_mut(GELU_CHUNK).for_each(gelu_chunk);
+    let build = GeluBuild::best();
+    x.par_chunks_mut(GELU_CHUNK).for_each(|c| gelu_with(build, c));
 }
 
 /// Values per GELU task.
 const GELU_CHUNK: usize = 4096;
 
-/// [`gelu`] of one chunk, built for the widest vectors this CPU has.
-fn gelu_chunk(c: &mut [f32]) {
+/// A build of [`gelu`]'s loop: the same source compiled for wider vectors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GeluBuild {
+    /// AVX-512 F (16 lanes).
+    Avx512,
+    /// AVX2 and FMA (8 lanes).
+    Avx2,
+    /// The baseline build (`mul_add` is a libm call where the target has no FMA).
+    Portable,
+}
+
+impl GeluBuild {
+    const ALL: [GeluBuild; 3] = [GeluBuild::Avx512, GeluBuild::Avx2, GeluBuild::Portable];
+
+    /// Every build this CPU can run, widest first.
+    pub fn available() -> Vec<GeluBuild> {
+        GeluBuild::ALL.into_iter().filter(|b| b.runs_here()).collect()
+    }
+
+    /// The widest build this CPU can run (what [`gelu`] uses).
+    pub fn best() -> GeluBuild {
+        GeluBuild::ALL.into_iter().find(|b| b.runs_here()).unwrap_or(GeluBuild::Portable)
+    }
+
+    /// Whether this CPU can run the build.
+    pub fn runs_here(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            GeluBuild::Avx512 => is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            GeluBuild::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            GeluBuild::Portable => true,
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+}
+
+/// [`gelu`] of `c` on this thread with `build`.
+///
+/// # Panics
+/// If this CPU cannot run `build` ([`GeluBuild::runs_here`]).
+pub fn gelu_with(build: GeluBuild, c: &mut [f32]) {
+    assert!(build.runs_here(), "gelu_with: this CPU cannot run the {build:?} build");
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f,avx2,fma")]
@@ -93,22 +136,20 @@ fn gelu_chunk(c: &mut [f32]) {
         fn avx2(c: &mut [f32]) {
             gelu_portable(c)
         }
-        if is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512 F (which implies AVX2 and FMA) was detected on this CPU.
-            return unsafe { avx512(c) };
-        }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            // SAFETY: AVX2 and FMA were detected on this CPU.
-            return unsafe { avx2(c) };
+        match build {
+            // SAFETY: AVX-512 F (which implies AVX2 and FMA) was detected (runs_here).
+            GeluBuild::Avx512 => return unsafe { avx512(c) },
+            // SAFETY: AVX2 and FMA were detected (runs_here).
+            GeluBuild::Avx2 => return unsafe { avx2(c) },
+            GeluBuild::Portable => {}
         }
     }
     gelu_portable(c)
 }
 
-/// [`gelu`] of a slice on one thread, in the baseline build (public for the
-/// test that holds the vector builds to its bits).
+/// [`gelu`] of a slice on one thread, in the baseline build.
 #[inline(always)]
-pub fn gelu_portable(c: &mut [f32]) {
+fn gelu_portable(c: &mut [f32]) {
     for v in c {
         *v = gelu_one(*v);
     }

@@ -316,16 +316,20 @@ fn ulp_at(v: f64) -> f64 {
 #[test]
 fn gelu_is_within_its_bound() {
     // Every 97th f32 in [−20, 20], both signs, through the pool (the widest
-    // vector build this CPU has) and through the baseline build.
+    // vector build this CPU has), and through every build on one thread.
     let top = 20.0f32.to_bits();
     let x: Vec<f32> = (0..=top).step_by(97).flat_map(|b| [f32::from_bits(b), -f32::from_bits(b)]).collect();
     let pool = ThreadPool::new(2).unwrap();
     let mut got = x.clone();
     pool.install(|| gelu(&mut got));
-    let mut portable = x.clone();
-    gelu_portable(&mut portable);
-    let same = got.iter().zip(&portable).filter(|(a, b)| a.to_bits() == b.to_bits()).count();
-    assert_eq!(same, x.len(), "the vector builds must return the portable build's bits");
+    let builds = GeluBuild::available();
+    assert_eq!(*builds.last().unwrap(), GeluBuild::Portable);
+    for build in builds {
+        let mut b = x.clone();
+        gelu_with(build, &mut b);
+        let same = got.iter().zip(&b).filter(|(a, b)| a.to_bits() == b.to_bits()).count();
+        assert_eq!(same, x.len(), "gelu_with({build:?}) must return the bits of the other builds");
+    }
     // Measured on this sample: 3.98e-8 absolute below −1, 2.54 ulp on
     // [−1, −0.5], 1.06 on [−0.5, 1] and 1.01 above.
     for (&xi, &g) in x.iter().zip(&got) {
