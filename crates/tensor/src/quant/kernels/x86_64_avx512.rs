@@ -412,7 +412,11 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
     if g == 32 {
         // One block per group: the weights are scaled once, then go
         // straight into the sums of every activation row (2 FMAs per row
-        // and block, against 3 for per-group partial sums). Zen 4, 2
+        // and block, against 3 for per-group partial sums). For every MX,
+        // so that a row's bits do not depend on the batch (test
+        // rows_do_not_depend_on_the_batch), although one row pays a
+        // multiply more per block than it saves (AVX-512 without VNNI
+        // decodes int4-g32 here; with VNNI one row is fixed point). Zen 4, 2
         // threads, 5 rows (int4-g32 beams), alternating: criterion 2560²
         // 5.76–5.94 GiB/s against 3.33–4.37; `avblip bench` OPT-2.7B,
         // 5 beams, 2.63 / 2.89 / 3.63 tok/s against 2.07 / 2.20 / 2.62.
