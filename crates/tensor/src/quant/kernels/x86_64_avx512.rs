@@ -213,6 +213,21 @@ fn prefetch(p: *const u8, bytes: usize) {
     }
 }
 
+/// The 32 activations of block `b` of every row of `x`, as two vectors each.
+///
+/// # Safety
+/// `x[i]..x[i] + 32b + 32` readable for every row; features present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+#[inline]
+unsafe fn load_x_block<const MX: usize>(x: [*const f32; MX], b: usize) -> [[__m512; 2]; MX] {
+    let mut xv = [[_mm512_setzero_ps(); 2]; MX];
+    for (v, &xi) in xv.iter_mut().zip(&x) {
+        // SAFETY: the caller's contract.
+        *v = unsafe { [_mm512_loadu_ps(xi.add(32 * b)), _mm512_loadu_ps(xi.add(32 * b + 16))] };
+    }
+    xv
+}
+
 /// `lut[u] = u - 8` for u in 0..16.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 #[inline]
@@ -364,13 +379,8 @@ unsafe fn dot_rows_i4<const RR: usize, const MX: usize>(
         if k / 2 < PF_MAX_ROW_BYTES {
             prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
         }
-        // SAFETY: block b covers x[32b..32b+32] and bytes [16b..16b+16] of
-        // each row, all inside their slices.
-        let mut xv = [[_mm512_setzero_ps(); 2]; MX];
-        for i in 0..MX {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
-        }
+        // SAFETY: block b < k / 32: inside every x[i].
+        let xv = unsafe { load_x_block(x, b) };
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             let (lo, hi) = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b), lut) };
@@ -424,11 +434,8 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
             if k / 2 < PF_MAX_ROW_BYTES {
                 prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
             }
-            let mut xv = [[_mm512_setzero_ps(); 2]; MX];
-            for i in 0..MX {
-                // SAFETY: block b < k / 32: inside every x[i].
-                xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
-            }
+            // SAFETY: block b < k / 32: inside every x[i].
+            let xv = unsafe { load_x_block(x, b) };
             for r in 0..RR {
                 // SAFETY: block b of row r < RR, and its scale (r * ng + b < RR * ng).
                 let (lo, hi, sv) = unsafe {
@@ -449,12 +456,8 @@ unsafe fn dot_rows_i4g<const RR: usize, const MX: usize>(
                 if k / 2 < PF_MAX_ROW_BYTES {
                     prefetch(next.wrapping_add(16 * b * RR), 16 * RR);
                 }
-                // SAFETY: block b < k / 32: inside every x[i] and every row.
-                let mut xv = [[_mm512_setzero_ps(); 2]; MX];
-                for i in 0..MX {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    xv[i] = unsafe { [_mm512_loadu_ps(x[i].add(32 * b)), _mm512_loadu_ps(x[i].add(32 * b + 16))] };
-                }
+                // SAFETY: block b < k / 32: inside every x[i].
+                let xv = unsafe { load_x_block(x, b) };
                 for r in 0..RR {
                     // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
                     let (lo, hi) = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b), lut) };
