@@ -376,17 +376,12 @@ impl Kernel {
             Inner::Avx512(isa) => x86_64_avx512::gemv(isa, x, k, w, out),
             #[cfg(target_arch = "x86_64")]
             Inner::Amx(isa) => x86_64_avx512::gemv(isa.avx512(), x, k, w, out),
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx2(isa) => x86_64_avx2::gemv(isa, x, k, w, out),
             _ => {
                 for (i, o) in out.iter_mut().enumerate() {
-                    let xi = &x[i * k..(i + 1) * k];
-                    match self.inner {
-                        #[cfg(target_arch = "x86_64")]
-                        Inner::Avx2(isa) => x86_64_avx2::gemv(isa, xi, k, w, o),
-                        _ => {
-                            check_rows(k, w, o.len());
-                            scalar::gemv(xi, k, w, o)
-                        }
-                    }
+                    check_rows(k, w, o.len());
+                    scalar::gemv(&x[i * k..(i + 1) * k], k, w, o)
                 }
             }
         }

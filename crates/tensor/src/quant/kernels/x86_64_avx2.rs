@@ -2,7 +2,8 @@
 //!
 //! Same structure as the AVX-512 file: weights widened to f32 in registers,
 //! four rows per activation load, the same per-row operations for `R = 4`
-//! and `R = 1`. Tails (`k % 8`) go through a zero-padded stack buffer, as
+//! and `R = 1`; for int4, up to five activation rows (beams) share each
+//! unpacked weight vector, again with each row's operations unchanged. Tails (`k % 8`) go through a zero-padded stack buffer, as
 //! AVX2 has no byte-granular masked loads.
 //!
 //! Every function with `#[target_feature]` is reached only through
@@ -141,232 +142,322 @@ unsafe fn load_i4_block(p: *const u8) -> [__m256; 4] {
     ]
 }
 
-/// `Σ_j w[r][j] · x[j]` for `RR` consecutive rows of stride `k`.
+/// `Σ_j w[r][j] · x_i[j]` for `RR` consecutive rows of stride `k` and `MX`
+/// activation rows: each weight vector is widened once and used `MX` times.
+/// Every (activation row, weight row) pair sees the same operations whatever
+/// `RR` and `MX` are. Returns `[i][r]`.
 ///
 /// # Safety
-/// `x..x+k` and `w..w+RR*k` readable; features present.
+/// Each `x[i]..x[i]+k` and `w..w+RR*k` readable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn dot_rows<L: Load8, const RR: usize>(x: *const f32, k: usize, w: *const L::Elem) -> [f32; RR] {
-    let mut a0 = [_mm256_setzero_ps(); RR];
-    let mut a1 = [_mm256_setzero_ps(); RR];
+unsafe fn dot_rows<L: Load8, const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const L::Elem,
+) -> [[f32; RR]; MX] {
+    let mut a0 = [[_mm256_setzero_ps(); RR]; MX];
+    let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
     let mut j = 0;
     // SAFETY (all loads below): `j + 16 <= k`, `j + 8 <= k`, or the tail of
     // `k - j < 8` elements copied through `pad8`.
     while j + 16 <= k {
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        let (x0, x1) = unsafe { (_mm256_loadu_ps(x.add(j)), _mm256_loadu_ps(x.add(j + 8))) };
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            let p = unsafe { w.add(r * k + j) };
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            a0[r] = _mm256_fmadd_ps(unsafe { L::load(p) }, x0, a0[r]);
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            a1[r] = _mm256_fmadd_ps(unsafe { L::load(p.add(8)) }, x1, a1[r]);
+            let (w0, w1) = unsafe {
+                let p = w.add(r * k + j);
+                (L::load(p), L::load(p.add(8)))
+            };
+            for i in 0..MX {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                let (x0, x1) = unsafe { (_mm256_loadu_ps(x[i].add(j)), _mm256_loadu_ps(x[i].add(j + 8))) };
+                a0[i][r] = _mm256_fmadd_ps(w0, x0, a0[i][r]);
+                a1[i][r] = _mm256_fmadd_ps(w1, x1, a1[i][r]);
+            }
         }
         j += 16;
     }
     if j + 8 <= k {
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        let x0 = unsafe { _mm256_loadu_ps(x.add(j)) };
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            a0[r] = _mm256_fmadd_ps(unsafe { L::load(w.add(r * k + j)) }, x0, a0[r]);
+            let w0 = unsafe { L::load(w.add(r * k + j)) };
+            for i in 0..MX {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                a0[i][r] = _mm256_fmadd_ps(w0, unsafe { _mm256_loadu_ps(x[i].add(j)) }, a0[i][r]);
+            }
         }
         j += 8;
     }
     if j < k {
         let len = k - j;
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        let xb = unsafe { pad8(x.add(j), len) };
-        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        let xt = unsafe { _mm256_loadu_ps(xb.as_ptr()) };
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             let wb = unsafe { pad8(w.add(r * k + j), len) };
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            a1[r] = _mm256_fmadd_ps(unsafe { L::load(wb.as_ptr()) }, xt, a1[r]);
+            let wt = unsafe { L::load(wb.as_ptr()) };
+            for i in 0..MX {
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                let xb = unsafe { pad8(x[i].add(j), len) };
+                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+                a1[i][r] = _mm256_fmadd_ps(wt, unsafe { _mm256_loadu_ps(xb.as_ptr()) }, a1[i][r]);
+            }
         }
     }
-    let mut out = [0.0; RR];
-    for r in 0..RR {
-        out[r] = hsum(_mm256_add_ps(a0[r], a1[r]));
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = hsum(_mm256_add_ps(a0[i][r], a1[i][r]));
+        }
     }
     out
 }
 
-/// Group-wise int8, `g % 16 == 0`.
+/// Group-wise int8, `g % 16 == 0`, `MX` activation rows (as [`dot_rows`]).
 ///
 /// # Safety
-/// `x..x+k`, `w..w+RR*k`, `s..s+RR*(k/g)` readable; features present.
+/// Each `x[i]..x[i]+k`, `w..w+RR*k`, `s..s+RR*(k/g)` readable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn dot_rows_i8g<const RR: usize>(x: *const f32, k: usize, g: usize, w: *const i8, s: *const u16) -> [f32; RR] {
+unsafe fn dot_rows_i8g<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    g: usize,
+    w: *const i8,
+    s: *const u16,
+) -> [[f32; RR]; MX] {
     let ng = k / g;
-    let mut tot = [_mm256_setzero_ps(); RR];
+    let mut tot = [[_mm256_setzero_ps(); RR]; MX];
     for gi in 0..ng {
-        let mut a0 = [_mm256_setzero_ps(); RR];
-        let mut a1 = [_mm256_setzero_ps(); RR];
+        let mut a0 = [[_mm256_setzero_ps(); RR]; MX];
+        let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
         let mut j = gi * g;
         while j < (gi + 1) * g {
-            // SAFETY: j + 16 <= (gi + 1) * g <= k.
-            let (x0, x1) = unsafe { (_mm256_loadu_ps(x.add(j)), _mm256_loadu_ps(x.add(j + 8))) };
             for r in 0..RR {
-                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                let p = unsafe { w.add(r * k + j) };
-                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                a0[r] = _mm256_fmadd_ps(unsafe { I8s::load(p) }, x0, a0[r]);
-                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                a1[r] = _mm256_fmadd_ps(unsafe { I8s::load(p.add(8)) }, x1, a1[r]);
+                // SAFETY: j + 16 <= (gi + 1) * g <= k, inside row r.
+                let (w0, w1) = unsafe {
+                    let p = w.add(r * k + j);
+                    (I8s::load(p), I8s::load(p.add(8)))
+                };
+                for i in 0..MX {
+                    // SAFETY: j + 16 <= k, inside x[i].
+                    let (x0, x1) = unsafe { (_mm256_loadu_ps(x[i].add(j)), _mm256_loadu_ps(x[i].add(j + 8))) };
+                    a0[i][r] = _mm256_fmadd_ps(w0, x0, a0[i][r]);
+                    a1[i][r] = _mm256_fmadd_ps(w1, x1, a1[i][r]);
+                }
             }
             j += 16;
         }
         for r in 0..RR {
             // SAFETY: r * ng + gi < RR * ng.
             let sv = splat_f16(unsafe { *s.add(r * ng + gi) });
-            tot[r] = _mm256_fmadd_ps(_mm256_add_ps(a0[r], a1[r]), sv, tot[r]);
+            for i in 0..MX {
+                tot[i][r] = _mm256_fmadd_ps(_mm256_add_ps(a0[i][r], a1[i][r]), sv, tot[i][r]);
+            }
         }
     }
-    let mut out = [0.0; RR];
-    for r in 0..RR {
-        out[r] = hsum(tot[r]);
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = hsum(tot[i][r]);
+        }
     }
     out
 }
 
-/// Int4 over blocks `b0..b1` of `RR` rows (unscaled partial sums, 2 accumulators).
+/// Int4 over blocks `b0..b1` of `RR` rows and `MX` activation rows
+/// (unscaled partial sums, 2 accumulators each).
 ///
 /// # Safety
-/// Blocks `b0..b1` inside `x` (`32·b1 <= k`) and inside each row of
-/// `w` (stride `k/2` bytes); features present.
+/// Blocks `b0..b1` inside every `x[i]` (`32·b1 <= k`) and inside each row
+/// of `w` (stride `k/2` bytes); features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn i4_blocks<const RR: usize>(x: *const f32, k: usize, w: *const u8, b0: usize, b1: usize) -> [__m256; RR] {
-    let mut a0 = [_mm256_setzero_ps(); RR];
-    let mut a1 = [_mm256_setzero_ps(); RR];
+unsafe fn i4_blocks<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const u8,
+    b0: usize,
+    b1: usize,
+) -> [[__m256; RR]; MX] {
+    let mut a0 = [[_mm256_setzero_ps(); RR]; MX];
+    let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
     for b in b0..b1 {
-        // SAFETY: as the caller guarantees for block b.
-        let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x.add(32 * b + o))) };
         for r in 0..RR {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+            // SAFETY: block b of row r, as the caller guarantees.
             let q = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b)) };
-            a0[r] = _mm256_fmadd_ps(q[0], xv[0], a0[r]);
-            a1[r] = _mm256_fmadd_ps(q[1], xv[1], a1[r]);
-            a0[r] = _mm256_fmadd_ps(q[2], xv[2], a0[r]);
-            a1[r] = _mm256_fmadd_ps(q[3], xv[3], a1[r]);
+            for i in 0..MX {
+                // SAFETY: block b of x[i], as the caller guarantees.
+                let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x[i].add(32 * b + o))) };
+                a0[i][r] = _mm256_fmadd_ps(q[0], xv[0], a0[i][r]);
+                a1[i][r] = _mm256_fmadd_ps(q[1], xv[1], a1[i][r]);
+                a0[i][r] = _mm256_fmadd_ps(q[2], xv[2], a0[i][r]);
+                a1[i][r] = _mm256_fmadd_ps(q[3], xv[3], a1[i][r]);
+            }
         }
     }
-    let mut out = [_mm256_setzero_ps(); RR];
-    for r in 0..RR {
-        out[r] = _mm256_add_ps(a0[r], a1[r]);
+    let mut out = [[_mm256_setzero_ps(); RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = _mm256_add_ps(a0[i][r], a1[i][r]);
+        }
     }
     out
 }
 
-/// `out[r] = W[r] · x` for every row in `w` (`out.len()` rows).
+/// Most activation rows per pass over a block of int4 weight rows (5 beams
+/// in one pass).
+const MX_MAX: usize = 5;
+
+/// `out[i][r] = W[r] · x[i*k..(i+1)*k]` for every row `r` in `w` and every
+/// activation row `i < out.len()`: for int4, up to [`MX_MAX`] activation
+/// rows share each unpacked weight vector. A row's result does not depend
+/// on how many rows run together.
 ///
 /// # Panics
-/// If a slice is shorter than `out.len()` rows of length `k` require.
-pub(super) fn gemv(_isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [f32]) {
-    let n = out.len();
-    assert!(x.len() >= k, "gemv: x has {} values, k = {k}", x.len());
+/// If `x` is shorter than `out.len()` rows, the output rows differ in
+/// length, or `w` holds fewer rows than they ask for.
+pub(super) fn gemv(isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let m = out.len();
+    if m == 0 {
+        return;
+    }
+    let n = out[0].len();
+    assert!(out.iter().all(|o| o.len() == n), "gemv: output rows differ in length");
+    assert!(x.len() >= m * k, "gemv: x has {} values for {m} rows of {k}", x.len());
     super::check_rows(k, w, n);
-    let xp = x.as_ptr();
-    // SAFETY (every call below): `_isa` proves the target features and
-    // `check_rows` bounds every slice to `n` rows of the layout.
-    let mut r0 = 0;
-    while r0 < n {
-        let rr = if r0 + R <= n { R } else { 1 };
-        let mut v = [0.0f32; R];
-        macro_rules! run {
-            ($f:ident $(::<$t:ty>)? ($($a:expr),* $(,)?)) => {
-                if rr == R {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    v = unsafe { $f::<$($t,)? R>($($a),*) };
-                } else {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    v[0] = unsafe { $f::<$($t,)? 1>($($a),*) }[0];
-                }
-            };
+    // Int4 shares its unpacking (10 operations per 32 weights) across the
+    // activation rows: Zen 4 with the AVX2 kernel forced, 5 rows, int4-g32
+    // 4.0–4.5 GiB/s against 2.3–2.6 one row at a time. The formats widened
+    // by one conversion per 8 weights run one activation row at a time, over
+    // the task's block from L2: sharing measured no faster for int8 (6.0–6.4
+    // against 5.9–6.8 GiB/s at 5 × 10240 × 2560) and slower for f16 (7.2–14.6
+    // against 13.1–16.7 at 5 × 2560²), alternating.
+    let mx = if matches!(w, Rows::I4(..) | Rows::I4G(..)) { MX_MAX } else { 1 };
+    for (c, outs) in out.chunks_mut(mx).enumerate() {
+        let x = &x[c * mx * k..];
+        match outs.len() {
+            1 => gemv_mx::<1>(isa, x, k, w, outs),
+            2 => gemv_mx::<2>(isa, x, k, w, outs),
+            3 => gemv_mx::<3>(isa, x, k, w, outs),
+            4 => gemv_mx::<4>(isa, x, k, w, outs),
+            _ => gemv_mx::<MX_MAX>(isa, x, k, w, outs),
         }
-        match w {
-            Rows::F32(d) => run!(dot_rows::<F32s>(xp, k, d.as_ptr().add(r0 * k))),
-            Rows::F16(d) => run!(dot_rows::<F16s>(xp, k, d.as_ptr().add(r0 * k))),
-            Rows::BF16(d) => run!(dot_rows::<BF16s>(xp, k, d.as_ptr().add(r0 * k))),
-            Rows::I8(q, s) => {
-                run!(dot_rows::<I8s>(xp, k, q.as_ptr().add(r0 * k)));
-                for i in 0..rr {
-                    v[i] *= s[r0 + i];
-                }
-            }
-            Rows::I8G(q, s, g) => {
-                run!(dot_rows_i8g(xp, k, g, q.as_ptr().add(r0 * k), s.as_ptr().add(r0 * (k / g))))
-            }
-            Rows::I4(q, s) => {
-                let p = q.as_ptr().wrapping_add(r0 * k / 2);
-                if rr == R {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    let a = unsafe { i4_blocks::<R>(xp, k, p, 0, k / 32) };
-                    for i in 0..R {
-                        v[i] = hsum_safe(_isa, a[i]) * s[r0 + i];
-                    }
-                } else {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    let a = unsafe { i4_blocks::<1>(xp, k, p, 0, k / 32) };
-                    v[0] = hsum_safe(_isa, a[0]) * s[r0];
-                }
-            }
-            Rows::I4G(q, s, g) => {
-                let p = q.as_ptr().wrapping_add(r0 * k / 2);
-                let ng = k / g;
-                let mut tot = [0.0f32; R];
-                // Per group: vector partial sums, then the f16 scale. Done
-                // through `i4_group` to keep the lanes-then-scale order of
-                // the AVX-512 kernel.
-                if rr == R {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    let t = unsafe { i4_group_rows::<R>(xp, k, g, p, s.as_ptr().add(r0 * ng)) };
-                    tot.copy_from_slice(&t);
-                } else {
-                    // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                    tot[0] = unsafe { i4_group_rows::<1>(xp, k, g, p, s.as_ptr().add(r0 * ng)) }[0];
-                }
-                v = tot;
-            }
-        }
-        out[r0..r0 + rr].copy_from_slice(&v[..rr]);
-        r0 += rr;
     }
 }
 
-/// [`hsum`] from safe code.
-fn hsum_safe(_isa: Avx2Isa, v: __m256) -> f32 {
-    // SAFETY: `_isa` proves AVX2.
-    unsafe { hsum(v) }
+/// [`gemv`] for exactly `MX` activation rows (`outs.len() == MX`, shapes
+/// checked), in blocks of weight rows sized to the 16 vector registers:
+/// [`R`] for one activation row, 2 for two, else 1.
+fn gemv_mx<const MX: usize>(_isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, outs: &mut [&mut [f32]]) {
+    let n = outs[0].len();
+    let xp: [*const f32; MX] = core::array::from_fn(|i| x[i * k..(i + 1) * k].as_ptr());
+    let rb = match MX {
+        1 => R,
+        2 => 2,
+        _ => 1,
+    };
+    let mut r0 = 0;
+    while r0 < n {
+        // SAFETY: `_isa` proves the target features; the caller's
+        // `check_rows` bounds rows r0..r0 + RR <= n, and every xp[i] has k
+        // values.
+        r0 += unsafe {
+            if rb == R && r0 + R <= n {
+                rows_block::<R, MX>(xp, k, w, r0, outs)
+            } else if rb == 2 && r0 + 2 <= n {
+                rows_block::<2, MX>(xp, k, w, r0, outs)
+            } else {
+                rows_block::<1, MX>(xp, k, w, r0, outs)
+            }
+        };
+    }
 }
 
-/// Group-wise int4 for `RR` rows: `Σ_g s[r][g] · (lanes of group g)`.
+/// `outs[i][r0..r0 + RR]` for weight rows `r0..r0 + RR` of `w` and the
+/// `MX` activation rows `x`; returns `RR`.
 ///
 /// # Safety
-/// `x..x+k`, `w..w+RR*k/2`, `s..s+RR*(k/g)` readable; `g % 32 == 0`;
+/// Rows `r0..r0 + RR` inside `w` (`check_rows` passed), each `x[i]..+k`
+/// readable, every `outs[i]` at least `r0 + RR` long; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn rows_block<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: Rows<'_>,
+    r0: usize,
+    outs: &mut [&mut [f32]],
+) -> usize {
+    // SAFETY: every kernel call reads inside rows r0..r0 + RR and the x
+    // rows, as the function's contract guarantees.
+    let v: [[f32; RR]; MX] = unsafe {
+        match w {
+            Rows::F32(d) => dot_rows::<F32s, RR, MX>(x, k, d.as_ptr().add(r0 * k)),
+            Rows::F16(d) => dot_rows::<F16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)),
+            Rows::BF16(d) => dot_rows::<BF16s, RR, MX>(x, k, d.as_ptr().add(r0 * k)),
+            Rows::I8(q, s) => {
+                let mut v = dot_rows::<I8s, RR, MX>(x, k, q.as_ptr().add(r0 * k));
+                for vi in &mut v {
+                    for (r, o) in vi.iter_mut().enumerate() {
+                        *o *= s[r0 + r];
+                    }
+                }
+                v
+            }
+            Rows::I8G(q, s, g) => dot_rows_i8g::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k), s.as_ptr().add(r0 * (k / g))),
+            Rows::I4(q, s) => {
+                let a = i4_blocks::<RR, MX>(x, k, q.as_ptr().add(r0 * k / 2), 0, k / 32);
+                let mut v = [[0.0f32; RR]; MX];
+                for (vi, ai) in v.iter_mut().zip(&a) {
+                    for (r, o) in vi.iter_mut().enumerate() {
+                        *o = hsum(ai[r]) * s[r0 + r];
+                    }
+                }
+                v
+            }
+            Rows::I4G(q, s, g) => {
+                i4_group_rows::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k / 2), s.as_ptr().add(r0 * (k / g)))
+            }
+        }
+    };
+    for (o, vi) in outs.iter_mut().zip(v) {
+        o[r0..r0 + RR].copy_from_slice(&vi);
+    }
+    RR
+}
+
+/// Group-wise int4 for `RR` rows and `MX` activation rows:
+/// `Σ_g s[r][g] · (lanes of group g)`.
+///
+/// # Safety
+/// Each `x[i]..x[i]+k`, `w..w+RR*k/2`, `s..s+RR*(k/g)` readable; `g % 32 == 0`;
 /// features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn i4_group_rows<const RR: usize>(x: *const f32, k: usize, g: usize, w: *const u8, s: *const u16) -> [f32; RR] {
+unsafe fn i4_group_rows<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    g: usize,
+    w: *const u8,
+    s: *const u16,
+) -> [[f32; RR]; MX] {
     let ng = k / g;
-    let mut tot = [_mm256_setzero_ps(); RR];
+    let mut tot = [[_mm256_setzero_ps(); RR]; MX];
     for gi in 0..ng {
-        // SAFETY: blocks of group gi lie inside x and every row.
-        let a = unsafe { i4_blocks::<RR>(x, k, w, gi * g / 32, (gi + 1) * g / 32) };
+        // SAFETY: blocks of group gi lie inside every x[i] and every row.
+        let a = unsafe { i4_blocks::<RR, MX>(x, k, w, gi * g / 32, (gi + 1) * g / 32) };
         for r in 0..RR {
             // SAFETY: r * ng + gi < RR * ng.
             let sv = splat_f16(unsafe { *s.add(r * ng + gi) });
-            tot[r] = _mm256_fmadd_ps(a[r], sv, tot[r]);
+            for i in 0..MX {
+                tot[i][r] = _mm256_fmadd_ps(a[i][r], sv, tot[i][r]);
+            }
         }
     }
-    let mut out = [0.0; RR];
-    for r in 0..RR {
-        out[r] = hsum(tot[r]);
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = hsum(tot[i][r]);
+        }
     }
     out
 }
