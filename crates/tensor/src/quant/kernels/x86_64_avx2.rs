@@ -142,6 +142,39 @@ unsafe fn load_i4_block(p: *const u8) -> [__m256; 4] {
     ]
 }
 
+/// Accumulators of [`dot_rows`]: `[activation row][weight row]`.
+type Acc<const RR: usize, const MX: usize> = [[__m256; RR]; MX];
+
+/// One 16-wide step at `j` for every (activation row, weight row) pair:
+/// `a0 += w[j..j+8] · x[j..j+8]`, `a1 += w[j+8..j+16] · x[j+8..j+16]`.
+///
+/// # Safety
+/// `j + 16 <= k`; each `x[i]..x[i]+k` and `w..w+RR*k` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn step16<L: Load8, const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const L::Elem,
+    j: usize,
+    a0: &mut Acc<RR, MX>,
+    a1: &mut Acc<RR, MX>,
+) {
+    for r in 0..RR {
+        // SAFETY: weights j..j+16 of row r, inside it (the contract).
+        let (w0, w1) = unsafe {
+            let p = w.add(r * k + j);
+            (L::load(p), L::load(p.add(8)))
+        };
+        for i in 0..MX {
+            // SAFETY: x[i][j..j+16], inside it (the contract).
+            let (x0, x1) = unsafe { (_mm256_loadu_ps(x[i].add(j)), _mm256_loadu_ps(x[i].add(j + 8))) };
+            a0[i][r] = _mm256_fmadd_ps(w0, x0, a0[i][r]);
+            a1[i][r] = _mm256_fmadd_ps(w1, x1, a1[i][r]);
+        }
+    }
+}
+
 /// `Σ_j w[r][j] · x_i[j]` for `RR` consecutive rows of stride `k` and `MX`
 /// activation rows: each weight vector is widened once and used `MX` times.
 /// Every (activation row, weight row) pair sees the same operations whatever
@@ -162,19 +195,8 @@ unsafe fn dot_rows<L: Load8, const RR: usize, const MX: usize>(
     // SAFETY (all loads below): `j + 16 <= k`, `j + 8 <= k`, or the tail of
     // `k - j < 8` elements copied through `pad8`.
     while j + 16 <= k {
-        for r in 0..RR {
-            // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            let (w0, w1) = unsafe {
-                let p = w.add(r * k + j);
-                (L::load(p), L::load(p.add(8)))
-            };
-            for i in 0..MX {
-                // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                let (x0, x1) = unsafe { (_mm256_loadu_ps(x[i].add(j)), _mm256_loadu_ps(x[i].add(j + 8))) };
-                a0[i][r] = _mm256_fmadd_ps(w0, x0, a0[i][r]);
-                a1[i][r] = _mm256_fmadd_ps(w1, x1, a1[i][r]);
-            }
-        }
+        // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
+        unsafe { step16::<L, RR, MX>(x, k, w, j, &mut a0, &mut a1) };
         j += 16;
     }
     if j + 8 <= k {
@@ -232,19 +254,8 @@ unsafe fn dot_rows_i8g<const RR: usize, const MX: usize>(
         let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
         let mut j = gi * g;
         while j < (gi + 1) * g {
-            for r in 0..RR {
-                // SAFETY: j + 16 <= (gi + 1) * g <= k, inside row r.
-                let (w0, w1) = unsafe {
-                    let p = w.add(r * k + j);
-                    (I8s::load(p), I8s::load(p.add(8)))
-                };
-                for i in 0..MX {
-                    // SAFETY: j + 16 <= k, inside x[i].
-                    let (x0, x1) = unsafe { (_mm256_loadu_ps(x[i].add(j)), _mm256_loadu_ps(x[i].add(j + 8))) };
-                    a0[i][r] = _mm256_fmadd_ps(w0, x0, a0[i][r]);
-                    a1[i][r] = _mm256_fmadd_ps(w1, x1, a1[i][r]);
-                }
-            }
+            // SAFETY: j + 16 <= (gi + 1) * g <= k: inside every row and x[i].
+            unsafe { step16::<I8s, RR, MX>(x, k, w, j, &mut a0, &mut a1) };
             j += 16;
         }
         for r in 0..RR {
