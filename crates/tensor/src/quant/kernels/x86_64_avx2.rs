@@ -3,8 +3,9 @@
 //! Same structure as the AVX-512 file: weights widened to f32 in registers,
 //! four rows per activation load, the same per-row operations for `R = 4`
 //! and `R = 1`; for int4, up to five activation rows (beams) share each
-//! unpacked weight vector, again with each row's operations unchanged. Tails (`k % 8`) go through a zero-padded stack buffer, as
-//! AVX2 has no byte-granular masked loads.
+//! unpacked weight vector, again with each row's operations unchanged.
+//! Tails (`k % 8`) go through a zero-padded stack buffer, as AVX2 has no
+//! byte-granular masked loads.
 //!
 //! Every function with `#[target_feature]` is reached only through
 //! [`Avx2Isa`], whose constructor checks those features.
