@@ -176,12 +176,6 @@ impl FixedX {
                     src[d * m + i] = &self.planes(i)[d * kp..d * kp + k];
                 }
             }
-            #[cfg(target_arch = "x86_64")]
-            match super::x86_64_avx512::Avx512Isa::new() {
-                Some(isa) => super::x86_64_avx512::fuse_digits(isa, &src[..3 * m], &mut b),
-                None => fuse_digits(&src[..3 * m], &mut b),
-            }
-            #[cfg(not(target_arch = "x86_64"))]
             fuse_digits(&src[..3 * m], &mut b);
             TileDigits::Fused(b)
         } else {
@@ -302,15 +296,21 @@ avx512_twin!(
     fn split_digits(xq: &[i32], planes: &mut [u8], kp: usize) -> i32 = split_digits_body
 );
 
-avx512_twin!(
-    /// The [`TileDigits::Fused`] rows from the `3m` digit planes `src`
-    /// (digit-major: `src[d·m + i]`), into `b` (every element written).
-    /// The twin of `x86_64_avx512::fuse_digits`, which `with_tile_digits`
-    /// runs where the CPU has AVX-512.
-    fn fuse_digits(src: &[&[u8]], b: &mut [u32]) -> () = fuse_digits_body
-);
+/// The [`TileDigits::Fused`] rows from the `3m` digit planes `src`
+/// (digit-major: `src[d·m + i]`), into `b` (every element written):
+/// `x86_64_avx512::fuse_digits` (a register transpose per 64-wide step)
+/// where the CPU has AVX-512, else [`fuse_digits_body`], its scalar twin
+/// (the same bytes, tested).
+fn fuse_digits(src: &[&[u8]], b: &mut [u32]) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(isa) = super::x86_64_avx512::Avx512Isa::new() {
+        return super::x86_64_avx512::fuse_digits(isa, src, b);
+    }
+    fuse_digits_body(src, b)
+}
 
-#[inline(always)]
+/// Scalar twin of `x86_64_avx512::fuse_digits`: one u32 (a quad of one
+/// digit plane) per store.
 fn fuse_digits_body(src: &[&[u8]], b: &mut [u32]) {
     let cols = src.len();
     let top = cols / 3 * 2; // columns of d₂ start here
