@@ -40,11 +40,25 @@ use crate::quant::format::{QuantError, QuantScheme, Rows};
 /// allocations of a few hundred KB go back to the OS when freed and
 /// page-fault again on the next call). A pool, not one vector: a prompt's
 /// product on fused digits keeps one packing per 5-row chunk alive (7 for
-/// the Q-former's 32 queries, 20 for its 100 frames).
+/// the Q-former's 32 queries, 20 for its 100 frames, 60 for a 300-token
+/// prompt).
 pub(crate) type SpareBuf<T> = std::thread::LocalKey<std::cell::RefCell<Vec<Vec<T>>>>;
 
-/// Most vectors a [`SpareBuf`] keeps.
-const SPARES: usize = 32;
+/// Most vectors a [`SpareBuf`] keeps: one per 5-row chunk of the longest
+/// prompt that runs on fused digits (`FUSED_GEMM_MAX_M`), so that no
+/// chunk's buffers are freed and faulted in again by the next call. The
+/// cost: they stay allocated between calls, at most 103 × 522 KB (54 MB)
+/// on the packing thread after a 512-row product with `k = 10240`, 31 MB
+/// after 300 rows. A call holds all of them at once anyway, so the peak
+/// during a prompt does not grow.
+///
+/// Measured against 32 (Zen 4, one thread packing 300 × 10240 in 60
+/// chunks, medians of 30): 20.8 ms per packing, about a third of its perf
+/// samples in the kernel's page-fault and page-zeroing code, against 6.9
+/// ms with every chunk reused. OPT-2.7B packs that product (`fc2`) once per
+/// layer, 32 times per prompt. With `k = 2560` (chunks under glibc's 128 KB
+/// mmap threshold) the two measured the same, 1.8 ms.
+const SPARES: usize = super::matmul::FUSED_GEMM_MAX_M.div_ceil(fixed::FUSED_MAX_M);
 
 /// Takes one of `buf`'s vectors (an empty one if there is none or `buf` is busy).
 pub(crate) fn take_spare<T: 'static>(buf: &'static SpareBuf<T>) -> Vec<T> {
