@@ -1261,8 +1261,8 @@ unsafe fn dot_row_pair_i4g_vnni(
     let gather = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 0, 0, 0, 0, 0, 0, 0, 0);
     let plane = 128 * steps;
     let (bytes, blocks) = (k / 2, k / 32);
-    let mut acc = _mm512_setzero_pd();
-    for st in 0..steps {
+    // Step st's block sums of both rows (f64) and their scales (f32).
+    let step = |st: usize| -> (__m512d, __m512d) {
         let (o, nb) = (st * 64, (blocks - 4 * st).min(4));
         // SAFETY: step st's 128 bytes of each plane and 16 corrections exist.
         let (d0l, d0h, d1l, d1h, d2l, d2h, cr) = unsafe {
@@ -1313,7 +1313,27 @@ unsafe fn dot_row_pair_i4g_vnni(
                 _mm_maskz_loadu_epi16(m, s[1].add(4 * st).cast()),
             )
         };
-        acc = _mm512_fmadd_pd(d, _mm512_cvtps_pd(_mm256_cvtph_ps(sc)), acc);
+        (d, _mm512_cvtps_pd(_mm256_cvtph_ps(sc)))
+    };
+    // Two steps per iteration, both computed before their FMAs: the steps'
+    // chains (load, unpack, 6 `vpdpbusd`, reduction, conversion) are
+    // independent and long, and this puts two of them side by side in the
+    // scheduler's window. The FMAs stay in step order (the same sums).
+    // Measured on Zen 4 (throttled to ~2.2 GHz), one thread, weights in L2,
+    // alternating with the one-step loop in one process: the ratio of the
+    // medians of 40, in 4 runs, 0.99–1.08 at 256 × 2560, 1.03–1.12 at
+    // 1024 × 768 and 0.97–1.09 at 64 × 10240; a few percent, no more.
+    let mut acc = _mm512_setzero_pd();
+    let mut st = 0;
+    while st + 2 <= steps {
+        let (d0, s0) = step(st);
+        let (d1, s1) = step(st + 1);
+        acc = _mm512_fmadd_pd(d1, s1, _mm512_fmadd_pd(d0, s0, acc));
+        st += 2;
+    }
+    if st < steps {
+        let (d, s) = step(st);
+        acc = _mm512_fmadd_pd(d, s, acc);
     }
     let mut out = [0.0f64; 8];
     // SAFETY: 8 f64 of stack.
