@@ -8,10 +8,11 @@
 //!   several matrices on the same `x` (q, k, v) as one packing and one
 //!   parallel pass.
 //! * **Prompts on VNNI** (per-channel int8, `m <= 512`, `k % 64 ==
-//!   0`, no tiles): the decode GEMV on fused digits, 5 rows at a time, every
-//!   task running all the chunks over its column block ([`gemv_chunked`]):
-//!   each row is bit-identical to that row decoded alone. Q-former layers
-//!   (32 queries, 100 frames) and prompts up to 512 tokens.
+//!   0`, no tiles): the digits of all rows packed densely into 16-lane
+//!   groups, every task summing all groups over its column block
+//!   ([`gemv_dense_products`]): the decode GEMV's exact integers, so each
+//!   row is bit-identical to that row decoded alone. Q-former layers (32
+//!   queries, 100 frames) and prompts up to 512 tokens.
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -93,7 +94,9 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     if m <= GEMV_MAX_M {
         return gemv_products(kernel, x, m, k, &mut [QProduct { w, bias, out }]);
     }
-    if chunked(kernel, w.scheme(), m, k) && gemv_chunked(kernel, x, m, k, &mut [QProduct { w, bias, out: &mut *out }]) {
+    if dense(kernel, w.scheme(), m, k)
+        && gemv_dense_products(kernel, x, m, k, &mut [QProduct { w, bias, out: &mut *out }])
+    {
         return;
     }
     let xt = kernel.pack_tile_x(w.scheme(), x, m, k);
@@ -142,8 +145,8 @@ pub struct QProduct<'a, 'w> {
 /// [`matmul_q`] for several matrices that multiply the same `x` (an
 /// attention block's q, k and v projections): with one kernel selection
 /// and, when every matrix has the same scheme, for decode (`m <=
-/// GEMV_MAX_M`) and for the fused-digit chunks of prompts on VNNI
-/// ([`gemv_chunked`]), one packing of `x` and one parallel pass over all of
+/// GEMV_MAX_M`) and for the dense fused digits of prompts on VNNI
+/// ([`gemv_dense_products`]), one packing of `x` and one parallel pass over all of
 /// their column blocks, so the two cores wait for each other once instead
 /// of once per matrix. Each block is the one [`matmul_q`] would run (its
 /// size depends on its own matrix only), so the outputs are bit for bit
@@ -168,14 +171,14 @@ pub fn matmul_q_shared_with(kernel: Kernel, x: &[f32], m: usize, products: &mut 
         assert_eq!(p.w.k(), k, "matmul_q_shared: matrices with k = {k} and {}", p.w.k());
     }
     let same = m > 0 && k > 0 && products.iter().all(|p| p.w.scheme() == scheme);
-    if same && (m <= GEMV_MAX_M || chunked(kernel, scheme, m, k)) {
+    if same && (m <= GEMV_MAX_M || dense(kernel, scheme, m, k)) {
         for p in products.iter() {
             check_shapes(x, p.w, p.bias, p.out, m);
         }
         if m <= GEMV_MAX_M {
             return gemv_products(kernel, x, m, k, products);
         }
-        if gemv_chunked(kernel, x, m, k, products) {
+        if gemv_dense_products(kernel, x, m, k, products) {
             return;
         }
     }
@@ -213,12 +216,13 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
     });
 }
 
-/// Largest `m` above [`GEMV_MAX_M`] that runs as fused-digit GEMVs of
-/// [`FUSED_ROWS`] rows ([`gemv_chunked`]) where the kernel has them. Above
-/// it, dequant + faer: the packing of all chunks (about 10 bytes per
-/// activation: `x_q`, the digit planes and the fused digits; 54 MB at
-/// 512 × 10240) is built before the parallel pass, and faer's f32 GEMM
-/// amortizes its dequant over long prompts.
+/// Largest `m` above [`GEMV_MAX_M`] that runs on dense fused digits
+/// ([`gemv_dense_products`]) where the kernel has them. Above it, dequant +
+/// faer: the packing (about 10 bytes per activation: `x_q`, the digit
+/// planes and the fused digits; 54 MB at 512 × 10240) is built before the
+/// parallel pass, and faer's f32 GEMM amortizes its dequant over long
+/// prompts. (The measurements below are of the 5-row chunks that preceded
+/// the dense groups, which are faster still.)
 ///
 /// Measured against dequant + faer, OPT-2.7B shape, 2 threads, alternating
 /// `avblip bench` runs in the same window (prefill seconds):
@@ -237,37 +241,39 @@ fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [
 /// 400 of text) and the 300-token benchmark; on Zen 5 that costs 2–4 % at
 /// 300 tokens, within that machine's noise, and gains 10–20 % on Zen 4.
 pub(crate) const FUSED_GEMM_MAX_M: usize = 512;
-/// Activation rows per fused-digit GEMV.
-const FUSED_ROWS: usize = super::kernels::fixed::FUSED_MAX_M;
 
 /// Whether [`matmul_q_with`] runs `m > GEMV_MAX_M` rows of `k` as
-/// [`gemv_chunked`] (per-channel int8 on VNNI without AMX tiles, up to
-/// [`FUSED_GEMM_MAX_M`] rows, `k % 64 == 0`), values permitting.
-fn chunked(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
+/// [`gemv_dense_products`] (per-channel int8 on VNNI without AMX tiles, up
+/// to [`FUSED_GEMM_MAX_M`] rows, `k % 64 == 0`), values permitting.
+fn dense(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
     m <= FUSED_GEMM_MAX_M && kernel.fused_gemv(scheme, k)
 }
 
 /// `out = x · Wᵀ + b` of every product (all with `x`'s `k`, one scheme,
-/// shapes checked) for `m` rows as fixed-point GEMVs of [`FUSED_ROWS`]
-/// rows each: `x` packed once, then one
-/// parallel pass over the column blocks of all products, every task
-/// running all the chunks on its block (which stays in L2). Each output is
-/// the row's decode result, bit for bit. `false` (nothing written) if a
-/// chunk cannot be packed: a value of `x` is not finite, or `k` is beyond
-/// the fixed point's `MAX_K`.
-fn gemv_chunked(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) -> bool {
-    let scheme = products[0].w.scheme();
-    let packs: Option<Vec<_>> =
-        x.chunks(FUSED_ROWS * k).map(|xc| kernel.pack_gemv_x(scheme, xc, xc.len() / k, k)).collect();
-    let Some(packs) = packs else { return false };
-    let (specs, tasks) = product_tasks(products, FUSED_ROWS);
-    debug_assert!(tasks.iter().all(|t| t.2.len() == m));
+/// shapes checked) for `m > GEMV_MAX_M` rows on dense fused digits: `x`
+/// packed once ([`Kernel::pack_dense_x`]), then one parallel pass over the
+/// column blocks of all products, every task summing all digit groups on
+/// its block (`x86_64_avx512::gemv_dense`). Each output is the row's
+/// decode result, bit for bit. `false` (nothing written) if `x` cannot be
+/// packed: a value is not finite, or `k` is beyond the fixed point's
+/// `MAX_K`.
+///
+/// Against the 5-row chunks of fused digits it replaced (each its own
+/// packing and GEMV, one of 16 lanes spent on a constant per chunk, and the
+/// Q-former's 32 = 6 · 5 + 2 rows leaving a 2-row tail on digit planes):
+/// Zen 4, throttled to ~2.2 GHz, 2 threads, the two alternating in one
+/// process (a temporary harness), ratio of medians of 15 in two runs:
+/// 32 × 768 × 768 1.11 / 1.15, 32 × 3072 × 768 1.18 / 1.17, 32 × 768 × 3072
+/// 1.08 / 1.08, 100 × 768 × 1024 1.14 / 1.13, 64 × 2560² 1.06 / 1.07,
+/// 64 × 10240 × 2560 1.06 / 1.09, 300 × 2560² 1.07 / 1.03, 300 × 2560 ×
+/// 10240 1.02 / 1.05 (n × k after m).
+fn gemv_dense_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) -> bool {
+    let Some(xp) = kernel.pack_dense_x(products[0].w.scheme(), x, m, k) else { return false };
+    let (specs, tasks) = product_tasks(products, m);
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
         let nr = block[0].len();
-        for (xp, chunk) in packs.iter().zip(block.chunks_mut(FUSED_ROWS)) {
-            kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), chunk);
-        }
+        kernel.gemv_fixed(&xp, w.rows(r0, r0 + nr), &mut block);
         for o_i in block {
             add_bias(o_i, bias, r0);
         }

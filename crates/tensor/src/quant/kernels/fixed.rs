@@ -120,6 +120,18 @@ pub(crate) enum TileDigits {
     /// so its sum `128 · Σ q` turns the top column's `Σ q · (d₂ + 128)` back
     /// into `Σ q · d₂`; the other columns are 0.
     Fused(Vec<u32>),
+    /// The digits of any `m > FUSED_MAX_M` rows packed densely into
+    /// groups of 16 columns (`[g][c]`, each group the layout of `Fused`):
+    /// column `d·m + i` of the `3m` (row `i`'s digit `d`, the top digit
+    /// made unsigned as in `Fused`) is column `j % 16` of group `j / 16`,
+    /// the last group's unused columns 0. No constant column: the kernel
+    /// sums each weight row itself (`x86_64_avx512::gemv_dense`). Rows
+    /// straddle groups, so all `⌈3m / 16⌉` groups are summed before any row
+    /// is finished, and no lane is spent on the constant or left over
+    /// between rows: 6 groups for the Q-former's 32 queries (5-row `Fused`
+    /// chunks took 6 and a 2-row tail on digit planes), 12 for 64 rows (13
+    /// chunks), 19 for 100 (20), 57 for 300 (60).
+    Dense(Vec<u32>),
 }
 
 impl FixedX {
@@ -176,7 +188,7 @@ impl FixedX {
                     src[d * m + i] = &self.planes(i)[d * kp..d * kp + k];
                 }
             }
-            fuse_digits(&src[..3 * m], &mut b);
+            fuse_columns(&src[..3 * m], 2 * m, true, &mut b);
             TileDigits::Fused(b)
         } else {
             TileDigits::Planes(core::array::from_fn(|d| {
@@ -191,6 +203,28 @@ impl FixedX {
             }))
         };
         self.tiles = Some(tiles);
+        self
+    }
+
+    /// Adds [`TileDigits::Dense`] (`k % 64 == 0` only, else unchanged).
+    pub(crate) fn with_dense_digits(mut self) -> Self {
+        let (m, k, kp) = (self.m, self.k, self.kp);
+        if !k.is_multiple_of(64) {
+            return self;
+        }
+        let cols = DIGITS * m;
+        let mut b = take_spare_len(&FUSED_BUF, cols.div_ceil(16) * 4 * k, 0);
+        let column = |c: usize| {
+            let (d, i) = (c / m, c % m);
+            &self.planes(i)[d * kp..d * kp + k]
+        };
+        for (g, bg) in b.chunks_exact_mut(4 * k).enumerate() {
+            let src: Vec<&[u8]> = (16 * g..cols.min(16 * g + 16)).map(column).collect();
+            // Columns 2m.. hold the top digits.
+            let top = (2 * m).saturating_sub(16 * g).min(src.len());
+            fuse_columns(&src, top, false, bg);
+        }
+        self.tiles = Some(TileDigits::Dense(b));
         self
     }
 
@@ -248,7 +282,7 @@ impl Drop for FixedX {
     fn drop(&mut self) {
         give_back(&XQ_BUF, std::mem::take(&mut self.xq));
         give_back(&DIGIT_BUF, std::mem::take(&mut self.digits));
-        if let Some(TileDigits::Fused(b)) = self.tiles.take() {
+        if let Some(TileDigits::Fused(b) | TileDigits::Dense(b)) = self.tiles.take() {
             give_back(&FUSED_BUF, b);
         }
     }
@@ -296,32 +330,39 @@ avx512_twin!(
     fn split_digits(xq: &[i32], planes: &mut [u8], kp: usize) -> i32 = split_digits_body
 );
 
-/// The [`TileDigits::Fused`] rows from the `3m` digit planes `src`
-/// (digit-major: `src[d·m + i]`), into `b` (every element written):
-/// `x86_64_avx512::fuse_digits` (a register transpose per 64-wide step)
-/// where the CPU has AVX-512, else [`fuse_digits_body`], its scalar twin
-/// (the same bytes, tested).
-fn fuse_digits(src: &[&[u8]], b: &mut [u32]) {
+/// The 16 u32 columns of [`TileDigits::Fused`] rows from the digit planes
+/// `src` (columns `0..src.len()`; those from `top` on hold top digits,
+/// made unsigned with `xor 0x80`), then the constant column `0x80808080`
+/// if `constant`, then zeros, into `b` (every element written; `4k` u32
+/// for planes of `k` bytes): `x86_64_avx512::fuse_columns` (a register
+/// transpose per 64-wide step) where the CPU has AVX-512, else
+/// [`fuse_columns_body`], its scalar twin (the same bytes, tested).
+fn fuse_columns(src: &[&[u8]], top: usize, constant: bool, b: &mut [u32]) {
     #[cfg(target_arch = "x86_64")]
     if let Some(isa) = super::x86_64_avx512::Avx512Isa::new() {
-        return super::x86_64_avx512::fuse_digits(isa, src, b);
+        return super::x86_64_avx512::fuse_columns(isa, src, top, constant, b);
     }
-    fuse_digits_body(src, b)
+    fuse_columns_body(src, top, constant, b)
 }
 
-/// Scalar twin of `x86_64_avx512::fuse_digits`: one u32 (a quad of one
+/// Scalar twin of `x86_64_avx512::fuse_columns`: one u32 (a quad of one
 /// digit plane) per store.
-fn fuse_digits_body(src: &[&[u8]], b: &mut [u32]) {
+fn fuse_columns_body(src: &[&[u8]], top: usize, constant: bool, b: &mut [u32]) {
     let cols = src.len();
-    let top = cols / 3 * 2; // columns of d₂ start here
+    assert!(cols + usize::from(constant) <= 16 && top <= cols, "fuse_columns: {cols} planes");
     for (q, row) in b.chunks_exact_mut(16).enumerate() {
         for (c, plane) in src.iter().enumerate() {
             let x = &plane[4 * q..4 * q + 4];
             let v = u32::from_le_bytes([x[0], x[1], x[2], x[3]]);
             row[c] = if c >= top { v ^ 0x8080_8080 } else { v };
         }
-        row[cols] = 0x8080_8080;
-        row[cols + 1..].fill(0);
+        let rest = if constant {
+            row[cols] = 0x8080_8080;
+            cols + 1
+        } else {
+            cols
+        };
+        row[rest..].fill(0);
     }
 }
 
@@ -801,7 +842,10 @@ mod tests {
     }
 
     /// The AVX-512 fused-digit layout (a transpose per 64-wide step) has
-    /// the bytes of the scalar loop, for every row count and random planes.
+    /// the bytes of the scalar loop: the 5-row chunks (`3m` planes, the top
+    /// digits from `2m`, the constant column) and the dense groups (any
+    /// number of planes up to 16, the top digits from any column, no
+    /// constant), on random planes.
     #[test]
     fn fused_digits_avx512_equal_scalar() {
         #[cfg(target_arch = "x86_64")]
@@ -811,15 +855,24 @@ mod tests {
                 return;
             };
             let mut rng = Rng(0x5eed_f05e);
-            for m in 1..=FUSED_MAX_M {
+            let mut cases: Vec<(usize, usize, bool)> = (1..=FUSED_MAX_M).map(|m| (3 * m, 2 * m, true)).collect();
+            cases.extend([
+                (16, 0, false),
+                (16, 16, false),
+                (16, 5, false),
+                (7, 3, false),
+                (1, 1, false),
+                (12, 12, false),
+            ]);
+            for (cols, top, constant) in cases {
                 for k in [64, 192, 768] {
                     let planes: Vec<Vec<u8>> =
-                        (0..3 * m).map(|_| (0..k).map(|_| ((rng.next() + 1.0) * 127.99) as u8).collect()).collect();
+                        (0..cols).map(|_| (0..k).map(|_| ((rng.next() + 1.0) * 127.99) as u8).collect()).collect();
                     let src: Vec<&[u8]> = planes.iter().map(|p| &p[..]).collect();
                     let (mut want, mut got) = (vec![7u32; 4 * k], vec![7u32; 4 * k]);
-                    fuse_digits_body(&src, &mut want);
-                    super::super::x86_64_avx512::fuse_digits(isa, &src, &mut got);
-                    assert_eq!(got, want, "m = {m}, k = {k}");
+                    fuse_columns_body(&src, top, constant, &mut want);
+                    super::super::x86_64_avx512::fuse_columns(isa, &src, top, constant, &mut got);
+                    assert_eq!(got, want, "{cols} planes, top from {top}, constant {constant}, k = {k}");
                 }
             }
         }

@@ -38,27 +38,12 @@ use crate::quant::format::{QuantError, QuantScheme, Rows};
 /// Per-thread packing buffers: taken for one call's packed operands and
 /// handed back when they are dropped, so calls reuse their pages (fresh
 /// allocations of a few hundred KB go back to the OS when freed and
-/// page-fault again on the next call). A pool, not one vector: a prompt's
-/// product on fused digits keeps one packing per 5-row chunk alive (7 for
-/// the Q-former's 32 queries, 20 for its 100 frames, 60 for a 300-token
-/// prompt).
+/// page-fault again on the next call). One call holds one vector of each
+/// pool; a pool keeps a few, in case packings overlap.
 pub(crate) type SpareBuf<T> = std::thread::LocalKey<std::cell::RefCell<Vec<Vec<T>>>>;
 
-/// Most vectors a [`SpareBuf`] keeps: one per 5-row chunk of the longest
-/// prompt that runs on fused digits (`FUSED_GEMM_MAX_M`), so that no
-/// chunk's buffers are freed and faulted in again by the next call. The
-/// cost: they stay allocated between calls, at most 103 × 522 KB (54 MB)
-/// on the packing thread after a 512-row product with `k = 10240`, 31 MB
-/// after 300 rows. A call holds all of them at once anyway, so the peak
-/// during a prompt does not grow.
-///
-/// Measured against 32 (Zen 4, one thread packing 300 × 10240 in 60
-/// chunks, medians of 30): 20.8 ms per packing, about a third of its perf
-/// samples in the kernel's page-fault and page-zeroing code, against 6.9
-/// ms with every chunk reused. OPT-2.7B packs that product (`fc2`) once per
-/// layer, 32 times per prompt. With `k = 2560` (chunks under glibc's 128 KB
-/// mmap threshold) the two measured the same, 1.8 ms.
-const SPARES: usize = super::matmul::FUSED_GEMM_MAX_M.div_ceil(fixed::FUSED_MAX_M);
+/// Most vectors a [`SpareBuf`] keeps.
+const SPARES: usize = 32;
 
 /// Takes one of `buf`'s vectors (an empty one if there is none or `buf` is busy).
 pub(crate) fn take_spare<T: 'static>(buf: &'static SpareBuf<T>) -> Vec<T> {
@@ -302,8 +287,9 @@ impl Kernel {
         }
     }
 
-    /// Whether the decode GEMV of `scheme` for rows of `k` runs 5 rows at a
-    /// time on fused digits without AMX tiles (VNNI, `x86_64_avx512::gemv_fused`).
+    /// Whether the decode GEMV of `scheme` for rows of `k` runs 3–5 rows
+    /// on fused digits without AMX tiles (VNNI, `x86_64_avx512::gemv_fused`),
+    /// and so prompts on dense fused digits ([`Kernel::pack_dense_x`]).
     pub(crate) fn fused_gemv(&self, scheme: QuantScheme, k: usize) -> bool {
         #[cfg(target_arch = "x86_64")]
         if matches!(self.inner, Inner::Avx512(_)) {
@@ -330,8 +316,8 @@ impl Kernel {
     /// Name of the code path [`matmul_q_with`](crate::quant::matmul_q_with)
     /// runs for `m` rows of `k` finite values: [`Kernel::gemv_name`] for
     /// decode (`m <= GEMV_MAX_M`); up to `FUSED_GEMM_MAX_M` (512) rows on
-    /// VNNI, per-channel int8 runs fused-digit GEMVs of 5 rows
-    /// ([`Kernel::decode_name`]); else [`Kernel::name`] (dequant + faer,
+    /// VNNI, per-channel int8 runs on dense fused digits, the decode GEMV's
+    /// integers ([`Kernel::decode_name`]); else [`Kernel::name`] (dequant + faer,
     /// or the tiles of the `amx` kernel).
     pub fn matmul_name(&self, scheme: QuantScheme, m: usize, k: usize) -> &'static str {
         if m <= super::matmul::GEMV_MAX_M {
@@ -356,6 +342,17 @@ impl Kernel {
             }
             _ => fixed::FixedI4::pack(x, m, k).map(fixed::Packed::I4),
         }
+    }
+
+    /// Packs all `m > FUSED_MAX_M` rows of `x[m, k]` as one
+    /// [`fixed::TileDigits::Dense`] operand for [`Kernel::gemv_fixed`], where
+    /// this kernel runs prompts on fused digits ([`Kernel::fused_gemv`]);
+    /// `None` otherwise, or when a value is not finite.
+    pub(crate) fn pack_dense_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::Packed> {
+        if m <= fixed::FUSED_MAX_M || !self.fused_gemv(scheme, k) {
+            return None;
+        }
+        Some(fixed::Packed::I8(fixed::FixedX::pack(x, m, k)?.with_dense_digits()))
     }
 
     /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every

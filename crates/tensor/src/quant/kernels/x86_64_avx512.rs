@@ -962,6 +962,11 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
     let n = out[0].len();
     assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
     super::check_rows(k, w, n);
+    if let Some(TileDigits::Dense(b)) = xp.tile_digits() {
+        assert!(k.is_multiple_of(64) && b.len() == (3 * m).div_ceil(16) * 4 * k, "gemv_fixed: dense digit layout");
+        // SAFETY: `check_rows` passed for n rows, the layout asserted, `isa.vnni` holds.
+        return unsafe { gemv_dense(xp, b, q, s, out) };
+    }
     if let Some(TileDigits::Fused(b)) = xp.tile_digits() {
         assert!(m <= FUSED_MAX_M && k.is_multiple_of(64) && b.len() == 4 * k, "gemv_fixed: fused digit layout");
         // SAFETY: `check_rows` passed for n rows, the layout asserted, `isa.vnni` holds.
@@ -1086,30 +1091,32 @@ pub(super) fn transpose16(r: &mut [__m512i; 16]) {
     }
 }
 
-/// `fixed::fuse_digits` for planes of `k % 64 == 0` bytes: per 64-wide
-/// step, the `3m` plane vectors (the top digits made unsigned, `xor 0x80`),
-/// the constant column `0x80808080` and zero columns are the 16 rows of a
-/// [`transpose16`], whose columns are the step's 16 tile rows. The same
-/// bytes as the scalar loop (tested), which wrote 4 bytes per store: that
-/// loop was 2.2 % of the int8 Q-former's samples, on the thread that
-/// packs while the other waits.
+/// `fixed::fuse_columns` for planes of `k % 64 == 0` bytes: per 64-wide
+/// step, the plane vectors (those from `top` on made unsigned, `xor
+/// 0x80`), the constant column `0x80808080` if `constant`, and zero
+/// columns are the 16 rows of a [`transpose16`], whose columns are the
+/// step's 16 tile rows. The same bytes as the scalar loop (tested), which
+/// wrote 4 bytes per store: that loop was 2.2 % of the int8 Q-former's
+/// samples, on the thread that packs while the other waits.
 ///
 /// # Panics
-/// If `src` holds more than 15 planes, not a multiple of 3, or a plane is
-/// not `b.len() / 4` bytes, a multiple of 64.
-pub(super) fn fuse_digits(_isa: Avx512Isa, src: &[&[u8]], b: &mut [u32]) {
+/// If `src` holds more than 16 planes (15 with `constant`), `top` is past
+/// them, or a plane is not `b.len() / 4` bytes, a multiple of 64.
+pub(super) fn fuse_columns(_isa: Avx512Isa, src: &[&[u8]], top: usize, constant: bool, b: &mut [u32]) {
     let (cols, k) = (src.len(), b.len() / 4);
-    assert!(cols < 16 && cols % 3 == 0 && k % 64 == 0, "fuse_digits: {cols} planes of {k}");
-    assert!(src.iter().all(|p| p.len() == k), "fuse_digits: planes of {k} bytes");
+    assert!(
+        cols + usize::from(constant) <= 16 && top <= cols && k.is_multiple_of(64),
+        "fuse_columns: {cols} planes of {k}"
+    );
+    assert!(src.iter().all(|p| p.len() == k), "fuse_columns: planes of {k} bytes");
     // SAFETY: the token proves AVX-512 F; the loads stay in the planes
     // (64c + 64 <= k) and the stores in `b` (256c + 256 <= 4k).
-    unsafe { fuse_digits_avx512(src, b) }
+    unsafe { fuse_columns_avx512(src, top, constant, b) }
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
-unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
+unsafe fn fuse_columns_avx512(src: &[&[u8]], top: usize, constant: bool, b: &mut [u32]) {
     let (cols, k) = (src.len(), b.len() / 4);
-    let top = cols / 3 * 2; // the d₂ planes start here
     let (flip, zero) = (_mm512_set1_epi32(0x8080_8080u32 as i32), _mm512_setzero_si512());
     for c in 0..k / 64 {
         let mut rows: [__m512i; 16] = core::array::from_fn(|j| match j {
@@ -1118,7 +1125,7 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
                 let v = unsafe { _mm512_loadu_si512(src[j].as_ptr().add(64 * c).cast()) };
                 if j >= top { _mm512_xor_si512(v, flip) } else { v }
             }
-            _ if j == cols => flip,
+            _ if j == cols && constant => flip,
             _ => zero,
         });
         transpose16(&mut rows);
@@ -1148,11 +1155,38 @@ unsafe fn fuse_digits_avx512(src: &[&[u8]], b: &mut [u32]) {
 /// `ws.len() == 16`; AVX-512 F present.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
 unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&mut [f32]], r0: usize) {
-    // SAFETY: each sums[r] is 16 i32 = 64 bytes.
-    let mut cols: [__m512i; 16] = core::array::from_fn(|r| unsafe { _mm512_loadu_si512(sums[r].as_ptr().cast()) });
-    transpose16(&mut cols);
+    let mut cols = [_mm512_setzero_si512(); 16];
+    // SAFETY: the same contract.
+    unsafe { transpose_sums(sums, &mut cols) };
+    let offset = cols[3 * out.len()];
+    // SAFETY: the same contract.
+    unsafe { finish_cols(xp, &cols, offset, ws, out, r0) }
+}
+
+/// `cols[c]` = column `c` of the 16 weight rows' lane sums `sums[r][c]`
+/// (one [`transpose16`]).
+///
+/// # Safety
+/// AVX-512 F present.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn transpose_sums(sums: &[[i32; 16]; 16], cols: &mut [__m512i; 16]) {
+    for (c, r) in cols.iter_mut().zip(sums) {
+        // SAFETY: each sums[r] is 16 i32 = 64 bytes.
+        *c = unsafe { _mm512_loadu_si512(r.as_ptr().cast()) };
+    }
+    transpose16(cols);
+}
+
+/// The f64 arithmetic of [`finish16`] on the digit columns `cols` (column
+/// `d·m + i` holds digit `d`'s sums of activation row `i` for the 16
+/// weight rows) and `offset = 128 · Σ q` of each weight row.
+///
+/// # Safety
+/// As [`finish16`], and `cols.len() >= 3 · out.len()`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma,f16c")]
+unsafe fn finish_cols(xp: &FixedX, cols: &[__m512i], offset: __m512i, ws: &[f32], out: &mut [&mut [f32]], r0: usize) {
     let m = out.len();
-    let offset = cols[3 * m];
     // SAFETY: ws holds 16 values.
     let w = unsafe {
         [_mm512_cvtps_pd(_mm256_loadu_ps(ws.as_ptr())), _mm512_cvtps_pd(_mm256_loadu_ps(ws.as_ptr().add(8)))]
@@ -1178,8 +1212,80 @@ unsafe fn finish16(xp: &FixedX, sums: &[[i32; 16]; 16], ws: &[f32], out: &mut [&
     }
 }
 
-/// [`gemv_fixed`] for up to `FUSED_MAX_M` activation rows (beams, and the
-/// 5-row chunks of short products in `matmul.rs`) on the
+/// `128 · Σ_j q[r][j]` of 16 weight rows of stride `k` (`steps = k / 64`),
+/// one per lane: the constant column that [`TileDigits::Dense`] leaves
+/// out, at one `vpdpbusd` (ones times the row) per 64 weights of a row,
+/// 1/16 of a digit group.
+///
+/// # Safety
+/// `w..w + 16·k` readable, `steps · 64 == k`; AVX-512 F/BW and VNNI present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+unsafe fn offsets16(w: *const i8, steps: usize, k: usize) -> __m512i {
+    let ones = _mm512_set1_epi8(1);
+    let mut acc = [_mm512_setzero_si512(); 16];
+    for c in 0..steps {
+        for (r, a) in acc.iter_mut().enumerate() {
+            // SAFETY: bytes 64c..64c + 64 of row r < 16 exist.
+            let v = unsafe { _mm512_loadu_si512(w.add(r * k + 64 * c).cast()) };
+            *a = _mm512_dpbusd_epi32(*a, ones, v);
+        }
+    }
+    transpose16(&mut acc);
+    let sum = acc.iter().fold(_mm512_setzero_si512(), |s, &a| _mm512_add_epi32(s, a));
+    _mm512_slli_epi32::<7>(sum)
+}
+
+/// [`gemv_fixed`] for any `m > FUSED_MAX_M` activation rows (prompts and
+/// the Q-former, `matmul.rs`) on [`TileDigits::Dense`] digits `b`: per 16
+/// weight rows, every group's lane sums ([`dot_rows_fused`], the weight
+/// rows staying in L1/L2 across the groups), each weight row's constant
+/// ([`offsets16`]), then [`finish_cols`] on all columns. The same exact
+/// integers as the decode kernels, so every row has its decode bits.
+///
+/// # Safety
+/// `check_rows(k, w, n)` passed for the output length `n`, `b` is the
+/// dense layout of `xp` (`⌈3m / 16⌉` groups of `4k` u32, `k % 64 == 0`);
+/// VNNI present.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+unsafe fn gemv_dense(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
+    let (m, k, n) = (out.len(), xp.k(), out[0].len());
+    let (steps, groups) = (k / 64, (3 * m).div_ceil(16));
+    let mut cols = vec![_mm512_setzero_si512(); 16 * groups];
+    let mut r0 = 0;
+    while n - r0 >= FUSED_RB {
+        // SAFETY: rows r0..r0 + 16 <= n hold k weights (`check_rows`).
+        let w = unsafe { q.as_ptr().add(r0 * k) };
+        for (g, cg) in cols.chunks_exact_mut(16).enumerate() {
+            // SAFETY: group g's 4k u32 are in `b` (the caller's layout); the rows as above.
+            let sums = unsafe { dot_rows_fused::<FUSED_RB>(b.as_ptr().add(g * 4 * k), steps, k, w) };
+            // SAFETY: AVX-512 F present.
+            unsafe { transpose_sums(&sums, cg.try_into().expect("16 columns")) };
+        }
+        // SAFETY: as above; rows r0..r0+16 of `s` and of every output row exist.
+        unsafe {
+            let offset = offsets16(w, steps, k);
+            finish_cols(xp, &cols, offset, &s[r0..r0 + FUSED_RB], out, r0);
+        }
+        r0 += FUSED_RB;
+    }
+    let mut t = vec![0i32; 16 * groups];
+    while r0 < n {
+        let row = &q[r0 * k..(r0 + 1) * k];
+        for (g, tg) in t.chunks_exact_mut(16).enumerate() {
+            // SAFETY: as above, one row.
+            let [sums] = unsafe { dot_rows_fused::<1>(b.as_ptr().add(g * 4 * k), steps, k, row.as_ptr()) };
+            tg.copy_from_slice(&sums);
+        }
+        let offset = 128 * row.iter().map(|&v| i64::from(v)).sum::<i64>();
+        for (i, o) in out.iter_mut().enumerate() {
+            let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
+            o[r0] = xp.finish(i, dot, s[r0]);
+        }
+        r0 += 1;
+    }
+}
+
+/// [`gemv_fixed`] for up to `FUSED_MAX_M` activation rows (beams) on the
 /// fused digits `b` ([`TileDigits::Fused`], `k % 64 == 0`): 16 `vpdpbusd`
 /// per 64 weights of a row give all `3m` digit sums at once, where the
 /// per-row planes take `3m` and a horizontal sum per digit and row. The
