@@ -55,13 +55,13 @@ pub fn layer_norm_ref(x: &mut [f32], d: usize, gamma: Option<&[f32]>, beta: Opti
 
 /// Exact (erf) GELU, `0.5·x·(1 + erf(x/√2))`, as `torch.nn.functional.gelu`
 /// with `approximate="none"` and HF's `ACT2FN["gelu"]`, in f32 without a
-/// per-value libm call, so the loop vectorizes ([`gelu_one`] has the formulas).
+/// per-value libm call, so the loop vectorizes (`gelu_one` has the formulas).
 ///
 /// Accuracy against the f64 formula ([`gelu_ref`] before its rounding to
 /// f32), measured on every 97th f32 in [−20, 20] by the test
-/// `gelu_is_within_its_bound` (its bounds in brackets): 1.06 ulp on
-/// [−0.5, 1] and 1.01 above 1 [1.25], 2.54 ulp on [−1, −0.5] [3]. Below −1,
-/// where |GELU| < 0.16, the error stays under 4.0·10⁻⁸ absolute [5·10⁻⁸]
+/// `gelu_is_within_its_bound` (its bounds in parentheses): 1.06 ulp on
+/// \[−0.5, 1\] and 1.01 above 1 (1.25), 2.54 ulp on \[−1, −0.5\] (3). Below −1,
+/// where |GELU| < 0.16, the error stays under 4.0·10⁻⁸ absolute (5·10⁻⁸)
 /// while its relative size grows: exp's argument −x²/2 carries an f32
 /// rounding. PyTorch's own CPU kernel evaluates erf with a 1.5·10⁻⁷ absolute
 /// error (Abramowitz–Stegun 7.1.26).

@@ -146,7 +146,7 @@ pub struct QProduct<'a, 'w> {
 /// attention block's q, k and v projections): with one kernel selection
 /// and, when every matrix has the same scheme, for decode (`m <=
 /// GEMV_MAX_M`) and for the dense fused digits of prompts on VNNI
-/// ([`gemv_dense_products`]), one packing of `x` and one parallel pass over all of
+/// (`gemv_dense_products`), one packing of `x` and one parallel pass over all of
 /// their column blocks, so the two cores wait for each other once instead
 /// of once per matrix. Each block is the one [`matmul_q`] would run (its
 /// size depends on its own matrix only), so the outputs are bit for bit

@@ -4,7 +4,7 @@
 //! * [`QuantScheme`]: `f32`, `f16`, `bf16`, `int8` (per-channel or
 //!   group-wise scales) and `int4` (group-wise or per-channel), all
 //!   weight-only with f32 activations. Packed layouts are documented in
-//!   [`format`] and are what the converter stores in the
+//!   [`format`](mod@format) and are what the converter stores in the
 //!   safetensors file, so loading is a zero-copy view.
 //! * [`QMatrix`]: a view over packed bytes (borrowed from an mmap when
 //!   aligned, copied otherwise), or an owned matrix from [`QMatrix::quantize`].
