@@ -112,8 +112,10 @@ fn int8_prefill_rows_equal_decode_rows() {
     let mut checked = 0;
     for kind in available_kernels() {
         let kernel = Kernel::new(kind).expect("available");
-        // n with a partial 16-row group; k of one 64-step chunk and of several.
-        for (si, &(n, k)) in [(37usize, 64usize), (300, 640), (21, 2560)].iter().enumerate() {
+        // n with a partial 16-row group; k of one 64-step chunk and of
+        // several, and from 3072 on (the dense kernel's other loop order,
+        // with n large enough for tasks of several 16-row blocks).
+        for (si, &(n, k)) in [(37usize, 64usize), (300, 640), (21, 2560), (600, 3072)].iter().enumerate() {
             let w = QMatrix::quantize(&values(300 + si as u64, n * k), n, k, scheme).unwrap();
             let bias = values(400 + si as u64, n);
             for m in [GEMV_MAX_M + 1, 16, 33, 70, 128, 300, 512] {

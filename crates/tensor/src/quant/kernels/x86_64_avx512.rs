@@ -1235,11 +1235,23 @@ unsafe fn offsets16(w: *const i8, steps: usize, k: usize) -> __m512i {
     _mm512_slli_epi32::<7>(sum)
 }
 
+/// From this `k` on, [`gemv_dense`] runs each digit group over all of a
+/// task's 16-row blocks in turn (the group's `16k` bytes of digits then
+/// stay in L2 while the task's weight rows stream past), below it each
+/// block over all groups (its 16 weight rows in L1/L2, all groups'
+/// digits streaming). Measured on Zen 4 (throttled to ~2.2 GHz, 2 threads,
+/// the two orders alternating in one process, ratio of medians of 15 in
+/// two runs, group-by-group over block-by-block time, m × n × k): 300 ×
+/// 2560 × 10240 0.85 / 0.90, 32 × 768 × 3072 0.95 / 0.97; with k ≤ 2560
+/// 0.96–1.07 (64 × 2560 × 2560 1.03 / 1.04, 300 × 2560 × 2560 1.04 / 1.07,
+/// 32 × 3072 × 768 1.06 / 1.07).
+const DENSE_GROUP_MAJOR_K: usize = 3072;
+
 /// [`gemv_fixed`] for any `m > FUSED_MAX_M` activation rows (prompts and
 /// the Q-former, `matmul.rs`) on [`TileDigits::Dense`] digits `b`: per 16
-/// weight rows, every group's lane sums ([`dot_rows_fused`], the weight
-/// rows staying in L1/L2 across the groups), each weight row's constant
-/// ([`offsets16`]), then [`finish_cols`] on all columns. The same exact
+/// weight rows, every group's lane sums ([`dot_rows_fused`]), each weight
+/// row's constant ([`offsets16`]), then [`finish_cols`] on all columns;
+/// the loops in the order of [`DENSE_GROUP_MAJOR_K`]. The same exact
 /// integers as the decode kernels, so every row has its decode bits.
 ///
 /// # Safety
@@ -1249,27 +1261,46 @@ unsafe fn offsets16(w: *const i8, steps: usize, k: usize) -> __m512i {
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
 unsafe fn gemv_dense(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mut [f32]]) {
     let (m, k, n) = (out.len(), xp.k(), out[0].len());
-    let (steps, groups) = (k / 64, (3 * m).div_ceil(16));
-    let mut cols = vec![_mm512_setzero_si512(); 16 * groups];
-    let mut r0 = 0;
-    while n - r0 >= FUSED_RB {
-        // SAFETY: rows r0..r0 + 16 <= n hold k weights (`check_rows`).
-        let w = unsafe { q.as_ptr().add(r0 * k) };
-        for (g, cg) in cols.chunks_exact_mut(16).enumerate() {
-            // SAFETY: group g's 4k u32 are in `b` (the caller's layout); the rows as above.
-            let sums = unsafe { dot_rows_fused::<FUSED_RB>(b.as_ptr().add(g * 4 * k), steps, k, w) };
-            // SAFETY: AVX-512 F present.
-            unsafe { transpose_sums(&sums, cg.try_into().expect("16 columns")) };
-        }
-        // SAFETY: as above; rows r0..r0+16 of `s` and of every output row exist.
+    let (steps, groups, blocks) = (k / 64, (3 * m).div_ceil(16), n / FUSED_RB);
+    // Group g's columns of block bl (16 vectors of its 16 weight rows).
+    let sum_group = |g: usize, bl: usize, cols: &mut [__m512i]| {
+        // SAFETY: rows 16bl..16bl + 16 <= n hold k weights (`check_rows`),
+        // group g's 4k u32 are in `b` (the caller's layout).
+        let sums = unsafe {
+            dot_rows_fused::<FUSED_RB>(b.as_ptr().add(g * 4 * k), steps, k, q.as_ptr().add(bl * FUSED_RB * k))
+        };
+        // SAFETY: AVX-512 F present.
+        unsafe { transpose_sums(&sums, (&mut cols[16 * g..16 * g + 16]).try_into().expect("16 columns")) };
+    };
+    let mut finish_block = |bl: usize, cols: &[__m512i]| {
+        let r0 = bl * FUSED_RB;
+        // SAFETY: as above; rows r0..r0 + 16 of `s` and of every output row exist.
         unsafe {
-            let offset = offsets16(w, steps, k);
-            finish_cols(xp, &cols, offset, &s[r0..r0 + FUSED_RB], out, r0);
+            let offset = offsets16(q.as_ptr().add(r0 * k), steps, k);
+            finish_cols(xp, cols, offset, &s[r0..r0 + FUSED_RB], out, r0);
         }
-        r0 += FUSED_RB;
+    };
+    if k >= DENSE_GROUP_MAJOR_K {
+        let mut cols = vec![_mm512_setzero_si512(); 16 * groups * blocks];
+        for g in 0..groups {
+            for (bl, cb) in cols.chunks_exact_mut(16 * groups).enumerate() {
+                sum_group(g, bl, cb);
+            }
+        }
+        for (bl, cb) in cols.chunks_exact(16 * groups).enumerate() {
+            finish_block(bl, cb);
+        }
+    } else {
+        let mut cols = vec![_mm512_setzero_si512(); 16 * groups];
+        for bl in 0..blocks {
+            for g in 0..groups {
+                sum_group(g, bl, &mut cols);
+            }
+            finish_block(bl, &cols);
+        }
     }
     let mut t = vec![0i32; 16 * groups];
-    while r0 < n {
+    for r0 in blocks * FUSED_RB..n {
         let row = &q[r0 * k..(r0 + 1) * k];
         for (g, tg) in t.chunks_exact_mut(16).enumerate() {
             // SAFETY: as above, one row.
@@ -1281,7 +1312,6 @@ unsafe fn gemv_dense(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mu
             let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
             o[r0] = xp.finish(i, dot, s[r0]);
         }
-        r0 += 1;
     }
 }
 
