@@ -122,7 +122,7 @@ pub(crate) enum TileDigits {
     Fused(Vec<u32>),
     /// The digits of any `m > FUSED_MAX_M` rows packed densely into
     /// groups of 16 columns (`[g][c]`, each group the layout of `Fused`):
-    /// column `d·m + i` of the `3m` (row `i`'s digit `d`, the top digit
+    /// column `j = d·m + i` of the `3m` (row `i`'s digit `d`, the top digit
     /// made unsigned as in `Fused`) is column `j % 16` of group `j / 16`,
     /// the last group's unused columns 0. No constant column: the kernel
     /// sums each weight row itself (`x86_64_avx512::gemv_dense`). Rows
