@@ -218,11 +218,15 @@ impl FixedX {
             let (d, i) = (c / m, c % m);
             &self.planes(i)[d * kp..d * kp + k]
         };
+        let mut src = [&[][..]; 16];
         for (g, bg) in b.chunks_exact_mut(4 * k).enumerate() {
-            let src: Vec<&[u8]> = (16 * g..cols.min(16 * g + 16)).map(column).collect();
+            let n = cols.min(16 * g + 16) - 16 * g;
+            for (j, p) in src[..n].iter_mut().enumerate() {
+                *p = column(16 * g + j);
+            }
             // Columns 2m.. hold the top digits.
-            let top = (2 * m).saturating_sub(16 * g).min(src.len());
-            fuse_columns(&src, top, false, bg);
+            let top = (2 * m).saturating_sub(16 * g).min(n);
+            fuse_columns(&src[..n], top, false, bg);
         }
         self.tiles = Some(TileDigits::Dense(b));
         self

@@ -1212,6 +1212,18 @@ unsafe fn finish_cols(xp: &FixedX, cols: &[__m512i], offset: __m512i, ws: &[f32]
     }
 }
 
+/// Output `r0` of every activation row from one weight row's lane sums
+/// `t` (column `d·m + i`: digit `d` of row `i`) and its `offset = 128 · Σ
+/// q`: `FixedX::finish` of `d₀ + 2⁸ d₁ + 2¹⁶ (d₂ − offset)`, the scalar
+/// form of [`finish_cols`] for a lone last row.
+fn finish_row(xp: &FixedX, t: &[i32], offset: i64, ws: f32, out: &mut [&mut [f32]], r0: usize) {
+    let m = out.len();
+    for (i, o) in out.iter_mut().enumerate() {
+        let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
+        o[r0] = xp.finish(i, dot, ws);
+    }
+}
+
 /// `128 · Σ_j q[r][j]` of 16 weight rows of stride `k` (`steps = k / 64`),
 /// one per lane: the constant column that [`TileDigits::Dense`] leaves
 /// out, at one `vpdpbusd` (ones times the row) per 64 weights of a row,
@@ -1307,11 +1319,7 @@ unsafe fn gemv_dense(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mu
             let [sums] = unsafe { dot_rows_fused::<1>(b.as_ptr().add(g * 4 * k), steps, k, row.as_ptr()) };
             tg.copy_from_slice(&sums);
         }
-        let offset = 128 * row.iter().map(|&v| i64::from(v)).sum::<i64>();
-        for (i, o) in out.iter_mut().enumerate() {
-            let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
-            o[r0] = xp.finish(i, dot, s[r0]);
-        }
+        finish_row(xp, &t, 128 * row.iter().map(|&v| i64::from(v)).sum::<i64>(), s[r0], out, r0);
     }
 }
 
@@ -1351,11 +1359,7 @@ unsafe fn gemv_fused(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mu
     while r0 < n {
         // SAFETY: as above, one row.
         let [t] = unsafe { dot_rows_fused::<1>(b.as_ptr(), steps, k, q.as_ptr().add(r0 * k)) };
-        let offset = i64::from(t[3 * m]);
-        for (i, o) in out.iter_mut().enumerate() {
-            let dot = i64::from(t[i]) + (i64::from(t[m + i]) << 8) + ((i64::from(t[2 * m + i]) - offset) << 16);
-            o[r0] = xp.finish(i, dot, s[r0]);
-        }
+        finish_row(xp, &t, i64::from(t[3 * m]), s[r0], out, r0);
         r0 += 1;
     }
 }
