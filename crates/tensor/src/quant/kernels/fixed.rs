@@ -448,17 +448,21 @@ pub(crate) enum Packed {
 /// ones. Every digit is multiplied with the nibble itself, `u = q + 8`
 /// (`0..=15`: the signed operand of `vpdpbusd` for digits 0 and 1, the
 /// unsigned one for the signed top digit), so each 32-bit lane (eight
-/// weights) sums `Σ u · x_q`, and `8 · Σ x_q` over those weights is
-/// subtracted once: the correction plane, 16 i32 per step. Each block's sum
-/// `D_b = Σ_{j in b} q_j · x_q[j]` is then exact (`|D_b| < 2³¹`); see
-/// [`gemv_i4g`] for how the blocks are scaled and added.
+/// weights) sums `Σ u · x_q`. The kernel adds a block's four lanes and
+/// subtracts the block's correction `8 · Σ x_q`, one i32 per block. In
+/// wrapping 32-bit arithmetic throughout: `Σ u · x_q` may pass 2³¹, but the
+/// block's sum `D_b = Σ_{j in b} q_j · x_q[j]` is exact (`|D_b| < 2³¹`);
+/// see [`gemv_i4g`] for how the blocks are scaled and added.
+///
+/// The kernel takes steps two at a time, so both are padded to an even
+/// number of steps: zero digits and zero corrections past the row's end.
 pub(crate) struct FixedI4 {
     x: FixedX,
     /// Steps of 128 weights per row.
     steps: usize,
-    /// Per row, [`DIGITS`] planes of `128 · steps` bytes.
+    /// Per row, [`DIGITS`] planes of `128 · padded_steps` bytes.
     planes: Vec<u8>,
-    /// Per row, `16 · steps` lane corrections `8 · Σ x_q`.
+    /// Per row, `4 · padded_steps` block corrections `8 · Σ x_q`.
     corr: Vec<i32>,
 }
 
@@ -470,13 +474,14 @@ impl FixedI4 {
         }
         let fx = FixedX::quantize(x, m, k)?;
         let steps = k.div_ceil(128);
-        let mut planes = vec![0u8; m * DIGITS * 128 * steps];
-        let mut corr = vec![0i32; m * 16 * steps];
-        let plane = 128 * steps;
+        let padded = steps.next_multiple_of(2);
+        let plane = 128 * padded;
+        let mut planes = vec![0u8; m * DIGITS * plane];
+        let mut corr = vec![0i32; m * 4 * padded];
         for i in 0..m {
             let xq = &fx.xq[i * k..(i + 1) * k];
             let pl = &mut planes[i * DIGITS * plane..(i + 1) * DIGITS * plane];
-            let cr = &mut corr[i * 16 * steps..(i + 1) * 16 * steps];
+            let cr = &mut corr[i * 4 * padded..(i + 1) * 4 * padded];
             // Block b (32 weights) of step s = b / 4, slot jb = b % 4: weights
             // 0..16 at plane offset 128s + 16jb, weights 16..32 at + 64. Both
             // halves' weights 4l..4l + 4 fall in lane 4jb + l of the step.
@@ -489,11 +494,8 @@ impl FixedI4 {
                             *p = (q >> (8 * d)) as u8;
                         }
                     }
-                    for (l, quad) in half.chunks_exact(4).enumerate() {
-                        let sum = quad.iter().fold(0i32, |a, &q| a.wrapping_add(q));
-                        cr[st * 16 + jb * 4 + l] += 8 * sum;
-                    }
                 }
+                cr[b] = blk.iter().fold(0i32, |a, &q| a.wrapping_add(q)).wrapping_mul(8);
             }
         }
         Some(FixedI4 { x: fx, steps, planes, corr })
@@ -509,27 +511,31 @@ impl FixedI4 {
         self.steps
     }
 
-    /// Row `i`'s digit planes (`DIGITS · 128 · steps` bytes).
+    /// Row `i`'s digit planes (`DIGITS` of `128 · padded_steps` bytes,
+    /// `padded_steps` = `steps` rounded up to even).
     pub(crate) fn planes(&self, i: usize) -> &[u8] {
-        let n = DIGITS * 128 * self.steps;
+        let n = DIGITS * 128 * self.steps.next_multiple_of(2);
         &self.planes[i * n..(i + 1) * n]
     }
 
-    /// Row `i`'s lane corrections (`16 · steps`).
+    /// Row `i`'s block corrections (`4 · padded_steps`).
     pub(crate) fn corr(&self, i: usize) -> &[i32] {
-        &self.corr[i * 16 * self.steps..(i + 1) * 16 * self.steps]
+        let n = 4 * self.steps.next_multiple_of(2);
+        &self.corr[i * n..(i + 1) * n]
     }
 
-    /// Output of row `i` from the four partial sums of [`gemv_i4g`].
-    pub(crate) fn finish(&self, i: usize, acc: [f64; 4]) -> f32 {
-        (((acc[0] + acc[1]) + (acc[2] + acc[3])) * self.x.scale[i]) as f32
+    /// Output of row `i` from the eight partial sums of [`gemv_i4g`].
+    pub(crate) fn finish(&self, i: usize, acc: [f64; 8]) -> f32 {
+        let sum4 = |a: &[f64]| (a[0] + a[1]) + (a[2] + a[3]);
+        ((sum4(&acc[..4]) + sum4(&acc[4..])) * self.x.scale[i]) as f32
     }
 }
 
 /// Scalar twin of the int4 (group 32) fixed-point kernel: per 32-weight
-/// block `b`, the exact `D_b = Σ q · x_q`; four f64 partial sums
-/// `acc[b % 4] = fma(D_b, s_b, acc[b % 4])` in block order; the output
-/// `((acc₀ + acc₁) + (acc₂ + acc₃)) · s` rounded to f32.
+/// block `b`, the exact `D_b = Σ q · x_q`; eight f64 partial sums
+/// `acc[b % 8] = fma(D_b, s_b, acc[b % 8])` in block order; the output
+/// `(((acc₀ + acc₁) + (acc₂ + acc₃)) + ((acc₄ + acc₅) + (acc₆ + acc₇))) · s`
+/// rounded to f32.
 ///
 /// # Panics
 /// If `w` is not int4 with group 32, or as [`gemv_i8`].
@@ -546,11 +552,11 @@ pub(crate) fn gemv_i4g(xp: &FixedI4, w: Rows<'_>, out: &mut [&mut [f32]]) {
         let xq = &xp.x.xq[i * k..(i + 1) * k];
         for (r, v) in o.iter_mut().enumerate() {
             let row = &q[r * k / 2..(r + 1) * k / 2];
-            let mut acc = [0.0f64; 4];
+            let mut acc = [0.0f64; 8];
             for b in 0..k / 32 {
                 let d: i64 = (b * 32..(b + 1) * 32).map(|j| nib(row, j) * i64::from(xq[j])).sum();
                 let sb = f64::from(half::f16::from_bits(s[r * (k / 32) + b]).to_f32());
-                acc[b % 4] = (d as f64).mul_add(sb, acc[b % 4]);
+                acc[b % 8] = (d as f64).mul_add(sb, acc[b % 8]);
             }
             *v = xp.finish(i, acc);
         }

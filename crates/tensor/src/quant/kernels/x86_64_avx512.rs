@@ -1365,13 +1365,12 @@ unsafe fn gemv_fused(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mu
 }
 
 /// Two int4 (group 32) weight rows against one fixed-point activation row
-/// (`fixed::FixedI4`): per row, the four f64 partial sums of
-/// `fixed::gemv_i4g`. The rows share every digit-plane load and one
-/// block-sum reduction; each row's lanes see exactly the operations of the
-/// twin, so a row's result does not depend on its partner (a lone last row
-/// is passed as both). Each row is prefetched twice as far ahead as a lone
-/// row would be: the pair consumes two rows per step (into L2:
-/// [`I4_PF_L2_BYTES`]).
+/// (`fixed::FixedI4`): per row, the eight f64 partial sums of
+/// `fixed::gemv_i4g`. The rows share every digit-plane load; each row's
+/// lanes see exactly the operations of the twin, so a row's result does
+/// not depend on its partner (a lone last row is passed as both). Each row
+/// is prefetched twice as far ahead as a lone row would be: the pair
+/// consumes two rows per step (into L2: [`I4_PF_L2_BYTES`]).
 ///
 /// Against one row per call (and `q = u − 8` unpacked for the low digits),
 /// OPT-2.7B int4-g32 decode shapes, 2 threads: cache-warm (criterion)
@@ -1382,9 +1381,9 @@ unsafe fn gemv_fused(xp: &FixedX, b: &[u32], q: &[i8], s: &[f32], out: &mut [&mu
 ///
 /// # Safety
 /// For both rows, `w[r]..w[r]+k/2` and the f16 scales `s[r]..s[r]+k/32`
-/// readable; the planes (`DIGITS · 128 · steps` bytes) and corrections
-/// (`16 · steps`) of `xp`'s row; `k % 32 == 0`; AVX-512 F/BW/VL and VNNI
-/// present.
+/// readable; the padded planes (`DIGITS · 128 · padded_steps` bytes) and
+/// corrections (`4 · padded_steps`) of `xp`'s row; `k % 32 == 0`; AVX-512
+/// F/BW/VL and VNNI present.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
 #[inline]
 unsafe fn dot_row_pair_i4g_vnni(
@@ -1394,37 +1393,98 @@ unsafe fn dot_row_pair_i4g_vnni(
     k: usize,
     w: [*const u8; 2],
     s: [*const u16; 2],
-) -> [[f64; 4]; 2] {
+) -> [[f64; 8]; 2] {
+    let (pairs, blocks) = (steps.div_ceil(2), k / 32);
+    // Pairs of steps whose eight blocks all exist: no masks.
+    let full = if blocks.is_multiple_of(8) { pairs } else { pairs - 1 };
+    let mut acc = [_mm512_setzero_pd(); 2];
+    for p in 0..pairs {
+        // SAFETY: as the caller guarantees; pair p < pairs.
+        let (d, sc) = unsafe {
+            if p < full {
+                pair_i4g::<false>(planes, corr, steps, k, w, s, p)
+            } else {
+                pair_i4g::<true>(planes, corr, steps, k, w, s, p)
+            }
+        };
+        for r in 0..2 {
+            acc[r] = _mm512_fmadd_pd(d[r], sc[r], acc[r]);
+        }
+    }
+    let mut out = [[0.0f64; 8]; 2];
+    for (o, a) in out.iter_mut().zip(acc) {
+        // SAFETY: 8 f64 of stack.
+        unsafe { _mm512_storeu_pd(o.as_mut_ptr(), a) };
+    }
+    out
+}
+
+/// Steps `2p` and `2p + 1` of [`dot_row_pair_i4g_vnni`]: per row, the
+/// eight block sums `D_b` (blocks `8p..8p + 8`, f64) and their scales.
+///
+/// Per step and row: 64 weight bytes, unpacked to the low and high
+/// nibbles `u`; six `vpdpbusd` with the digit planes; the digits combined
+/// (`a0 + a1·2⁸ + a2·2¹⁶`, wrapping), so each 32-bit lane sums `Σ u · x_q`
+/// over its eight weights, four lanes per block. The two steps' four
+/// vectors are then reduced together: two rounds of unpacks and adds leave
+/// lane `4L + 2s + r` with block `L` of step `s` and row `r`, a permute
+/// puts them in block order per row, and the block corrections (the same
+/// for both rows) are subtracted. Against reducing each step alone (one
+/// `vpermd` and two adds more per step, and four lane corrections per step
+/// subtracted before the sums), on Zen 4 with one thread and weights in L2,
+/// the old and new kernels alternating in one process (a throttled host),
+/// medians of 15 in three runs: 19.8 / 22.7 / 38.0 against 17.7 / 20.8 /
+/// 35.1 ns per step of both rows (−7 to −11 %). Without the reductions
+/// and scales at all, the step's loads, unpacks, `vpdpbusd` and digit
+/// combining alone took 11.6–16.6 ns in the same harness.
+///
+/// `MASKED` is the last pair when the row ends inside it: weights and
+/// scales past the row's end are loaded as zeros, so their blocks add
+/// `fma(0, 0, acc) = acc` exactly (`acc` starts at `+0` and is never `−0`).
+///
+/// # Safety
+/// As [`dot_row_pair_i4g_vnni`], and `p < steps.div_ceil(2)`; without
+/// `MASKED`, blocks `8p..8p + 8` exist.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma,f16c")]
+#[inline]
+unsafe fn pair_i4g<const MASKED: bool>(
+    planes: *const u8,
+    corr: *const i32,
+    steps: usize,
+    k: usize,
+    w: [*const u8; 2],
+    s: [*const u16; 2],
+    p: usize,
+) -> ([__m512d; 2], [__m512d; 2]) {
     let low = _mm512_set1_epi8(0x0F);
-    // After the pair reduction, lane 4L holds block L's sum of row 0 and
-    // lane 4L + 1 that of row 1.
-    let gather = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 0, 0, 0, 0, 0, 0, 0, 0);
-    let plane = 128 * steps;
+    let plane = 128 * steps.next_multiple_of(2);
     let (bytes, blocks) = (k / 2, k / 32);
-    // Step st's block sums of both rows (f64) and their scales (f32).
-    let step = |st: usize| -> (__m512d, __m512d) {
-        let (o, nb) = (st * 64, (blocks - 4 * st).min(4));
-        // SAFETY: step st's 128 bytes of each plane and 16 corrections exist.
-        let (d0l, d0h, d1l, d1h, d2l, d2h, cr) = unsafe {
-            let p = planes.add(st * 128);
+    let mut t = [_mm512_setzero_si512(); 2];
+    for (h, t) in t.iter_mut().enumerate() {
+        let st = 2 * p + h;
+        let o = st * 64;
+        // SAFETY: step st < padded_steps: its 128 bytes of each plane exist.
+        let (d0l, d0h, d1l, d1h, d2l, d2h) = unsafe {
+            let q = planes.add(st * 128);
             (
-                _mm512_loadu_si512(p.cast()),
-                _mm512_loadu_si512(p.add(64).cast()),
-                _mm512_loadu_si512(p.add(plane).cast()),
-                _mm512_loadu_si512(p.add(plane + 64).cast()),
-                _mm512_loadu_si512(p.add(2 * plane).cast()),
-                _mm512_loadu_si512(p.add(2 * plane + 64).cast()),
-                _mm512_loadu_si512(corr.add(st * 16).cast()),
+                _mm512_loadu_si512(q.cast()),
+                _mm512_loadu_si512(q.add(64).cast()),
+                _mm512_loadu_si512(q.add(plane).cast()),
+                _mm512_loadu_si512(q.add(plane + 64).cast()),
+                _mm512_loadu_si512(q.add(2 * plane).cast()),
+                _mm512_loadu_si512(q.add(2 * plane + 64).cast()),
             )
         };
         let mut c = [_mm512_setzero_si512(); 2];
         for (c, &w) in c.iter_mut().zip(&w) {
-            // SAFETY: bytes o..o+64 of the row, or only those below k/2 (mask).
+            // SAFETY: bytes o..o+64 of the row, or (masked) only those below k/2.
             let b = unsafe {
-                if o + 64 <= bytes {
-                    _mm512_loadu_si512(w.add(o).cast())
+                if MASKED {
+                    let n = bytes.saturating_sub(o).min(64);
+                    let mask = if n == 0 { 0 } else { u64::MAX >> (64 - n) };
+                    _mm512_maskz_loadu_epi8(mask, w.wrapping_add(o).cast())
                 } else {
-                    _mm512_maskz_loadu_epi8(u64::MAX >> (64 - (bytes - o)), w.add(o).cast())
+                    _mm512_loadu_si512(w.add(o).cast())
                 }
             };
             _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(2 * VNNI_PF_BYTES + o).cast());
@@ -1435,50 +1495,33 @@ unsafe fn dot_row_pair_i4g_vnni(
             let a0 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d0l, ulo), d0h, uhi);
             let a1 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, d1l, ulo), d1h, uhi);
             let a2 = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(z, ulo, d2l), uhi, d2h);
-            // Per lane Σ u · x_q (|.| < 2³⁰) minus 8 · Σ x_q: Σ q · x_q over
-            // its 8 weights, exact (|.| < 2²⁹).
-            let ux = _mm512_add_epi32(_mm512_add_epi32(a0, _mm512_slli_epi32::<8>(a1)), _mm512_slli_epi32::<16>(a2));
-            *c = _mm512_sub_epi32(ux, cr);
+            // Per lane Σ u · x_q over its 8 weights, mod 2³².
+            *c = _mm512_add_epi32(_mm512_add_epi32(a0, _mm512_slli_epi32::<8>(a1)), _mm512_slli_epi32::<16>(a2));
         }
-        // Block sums (the 4 lanes of each 128-bit lane) of both rows at
-        // once: [a0+a2, b0+b2, a1+a3, b1+b3], then + its halves swapped.
-        let t = _mm512_add_epi32(_mm512_unpacklo_epi32(c[0], c[1]), _mm512_unpackhi_epi32(c[0], c[1]));
-        let t = _mm512_add_epi32(t, _mm512_shuffle_epi32::<0b01_00_11_10>(t));
-        let d = _mm512_cvtepi32_pd(_mm512_castsi512_si256(_mm512_permutexvar_epi32(gather, t)));
-        // SAFETY: the nb <= 4 scales of this step's blocks (masked loads).
-        let sc = unsafe {
-            let m = (1u8 << nb) - 1;
-            _mm_unpacklo_epi64(
-                _mm_maskz_loadu_epi16(m, s[0].add(4 * st).cast()),
-                _mm_maskz_loadu_epi16(m, s[1].add(4 * st).cast()),
-            )
+        // Per 128-bit lane L (block L of the step): [r0: l0+l2, r1: l0+l2, r0: l1+l3, r1: l1+l3].
+        *t = _mm512_add_epi32(_mm512_unpacklo_epi32(c[0], c[1]), _mm512_unpackhi_epi32(c[0], c[1]));
+    }
+    // Lane 4L + 2s + r: block L of step s, row r.
+    let u = _mm512_add_epi32(_mm512_unpacklo_epi64(t[0], t[1]), _mm512_unpackhi_epi64(t[0], t[1]));
+    // Lane 8r + 4s + L: row r's blocks 8p..8p + 8 in order.
+    let order = _mm512_setr_epi32(0, 4, 8, 12, 2, 6, 10, 14, 1, 5, 9, 13, 3, 7, 11, 15);
+    // SAFETY: blocks 8p..8p + 8 < 4 · padded_steps of the corrections.
+    let cr = unsafe { _mm512_broadcast_i64x4(_mm256_loadu_si256(corr.add(8 * p).cast())) };
+    let d = _mm512_sub_epi32(_mm512_permutexvar_epi32(order, u), cr);
+    let d = [_mm512_cvtepi32_pd(_mm512_castsi512_si256(d)), _mm512_cvtepi32_pd(_mm512_extracti64x4_epi64::<1>(d))];
+    let sc = core::array::from_fn(|r| {
+        // SAFETY: the row's scales of blocks 8p..8p + 8, or (masked) of those below k/32.
+        let h = unsafe {
+            if MASKED {
+                let mask = (1u32 << (blocks - 8 * p).min(8)) - 1;
+                _mm_maskz_loadu_epi16(mask as u8, s[r].wrapping_add(8 * p).cast())
+            } else {
+                _mm_loadu_si128(s[r].add(8 * p).cast())
+            }
         };
-        (d, _mm512_cvtps_pd(_mm256_cvtph_ps(sc)))
-    };
-    // Two steps per iteration, both computed before their FMAs: the steps'
-    // chains (load, unpack, 6 `vpdpbusd`, reduction, conversion) are
-    // independent and long, and this puts two of them side by side in the
-    // scheduler's window. The FMAs stay in step order (the same sums).
-    // Measured on Zen 4 (throttled to ~2.2 GHz), one thread, weights in L2,
-    // alternating with the one-step loop in one process: the ratio of the
-    // medians of 40, in 4 runs, 0.99–1.08 at 256 × 2560, 1.03–1.12 at
-    // 1024 × 768 and 0.97–1.09 at 64 × 10240; a few percent, no more.
-    let mut acc = _mm512_setzero_pd();
-    let mut st = 0;
-    while st + 2 <= steps {
-        let (d0, s0) = step(st);
-        let (d1, s1) = step(st + 1);
-        acc = _mm512_fmadd_pd(d1, s1, _mm512_fmadd_pd(d0, s0, acc));
-        st += 2;
-    }
-    if st < steps {
-        let (d, s) = step(st);
-        acc = _mm512_fmadd_pd(d, s, acc);
-    }
-    let mut out = [0.0f64; 8];
-    // SAFETY: 8 f64 of stack.
-    unsafe { _mm512_storeu_pd(out.as_mut_ptr(), acc) };
-    [[out[0], out[1], out[2], out[3]], [out[4], out[5], out[6], out[7]]]
+        _mm512_cvtps_pd(_mm256_cvtph_ps(h))
+    });
+    (d, sc)
 }
 
 /// `out[i][r] = W[r] · x_i` for int4 rows with group 32 and the
