@@ -454,8 +454,8 @@ pub(crate) enum Packed {
 /// block's sum `D_b = Σ_{j in b} q_j · x_q[j]` is exact (`|D_b| < 2³¹`);
 /// see [`gemv_i4g`] for how the blocks are scaled and added.
 ///
-/// The kernel takes steps two at a time, so both are padded to an even
-/// number of steps: zero digits and zero corrections past the row's end.
+/// The kernel takes steps two at a time, so the planes and the corrections
+/// are padded to an even number of steps, with zeros past the row's end.
 pub(crate) struct FixedI4 {
     x: FixedX,
     /// Steps of 128 weights per row.
