@@ -78,6 +78,14 @@ pub(crate) const MAX_M_TILES: usize = 8;
 /// row. Unpacking the nibbles is shared by all rows, but each row costs 6
 /// `vpdpbusd` and the block sums per 128 weights, more than the f32 kernel's
 /// 8 FMAs on two ports.
+///
+/// Beams on [`TileDigits::Fused`] digits (as int8 runs 3–5 rows) were tried
+/// too: per 32-weight block and weight row, 8 `vpdpbusd` with the unpacked
+/// quads broadcast, then the 16 column sums to f64 and two FMAs with the
+/// block's scale. Bit-identical to a twin, but no faster than the f32 GEMV
+/// (Zen 4, criterion `beams` 5 × 2560², alternating processes: 1.32 / 0.94 /
+/// 1.07 ms against 1.18 / 0.86 / 1.14): the per-block conversion and FMAs
+/// cost what the f32 kernel's FMAs do.
 pub(crate) const MAX_M_I4: usize = 1;
 /// Longest row the kernels accept: each digit's sum over `k` products
 /// (`|d · q| ≤ 255 · 128`) must fit an i32 (`32640 · 65536 < 2³¹`).
