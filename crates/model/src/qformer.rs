@@ -118,28 +118,26 @@ impl AttnBlock {
         })
     }
 
-    /// `x = LN(x + dense(MHA(q = x, k = v = kv)))`: self-attention for
-    /// `kv = None`, else cross-attention over `kv = (encoder, s)` (`s` rows).
-    /// The projections that read the same input share one pass
-    /// ([`Linear::forward_shared`]: the same outputs as one by one).
-    fn forward(&self, x: &mut [f32], lq: usize, kv: Option<(&[f32], usize)>, heads: usize) {
+    /// `x = LN(x + dense(MHA(q = x, k, v)))`: self-attention for `kv =
+    /// None` (q, k and v projected from `x` in one shared pass,
+    /// [`Linear::forward_shared`]), else cross-attention over the keys and
+    /// values `kv = (k, v, s)` of `s` encoder rows, projected beforehand
+    /// ([`QFormer::cross_keys_values`]).
+    fn forward(&self, x: &mut [f32], lq: usize, kv: Option<(&[f32], &[f32], usize)>, heads: usize) {
         let h = self.query.n_out;
-        let s = kv.map_or(lq, |(_, s)| s);
-        let (mut k, mut v) = (vec![0.0; s * h], vec![0.0; s * h]);
-        let q = match kv {
+        let mut own = None;
+        let (q, k, v, s) = match kv {
             None => {
-                let mut q = vec![0.0; lq * h];
+                let (mut q, mut k, mut v) = (vec![0.0; lq * h], vec![0.0; lq * h], vec![0.0; lq * h]);
                 Linear::forward_shared(&[&self.query, &self.key, &self.value], x, lq, &mut [&mut q, &mut k, &mut v]);
-                q
+                let (k, v) = own.insert((k, v));
+                (q, &k[..], &v[..], lq)
             }
-            Some((enc, s)) => {
-                Linear::forward_shared(&[&self.key, &self.value], enc, s, &mut [&mut k, &mut v]);
-                self.query.forward(x, lq)
-            }
+            Some((k, v, s)) => (self.query.forward(x, lq), k, v, s),
         };
         let mut ctx = vec![0.0; lq * h];
         let dims = AttnDims { lq, lk: s, heads, head_dim: h / heads };
-        attention(&q, &k, &v, dims, ((h / heads) as f32).powf(-0.5), Mask::default(), &mut ctx);
+        attention(&q, k, v, dims, ((h / heads) as f32).powf(-0.5), Mask::default(), &mut ctx);
         let out = self.dense.forward(&ctx, lq);
         ops::add_inplace(x, &out);
         self.norm.forward(x);
@@ -194,14 +192,32 @@ impl QFormer {
         avblip_tensor::busy_workers(|| self.forward_inner(queries, nq, encoder, s))
     }
 
+    /// The keys and values of every cross-attention layer, `[s, hidden]`
+    /// each, in layer order: they read only the encoder, so all of them
+    /// are projected in one shared pass (for packed weights, one packing
+    /// of the encoder rows and one parallel region instead of one per
+    /// layer; the same outputs as layer by layer).
+    fn cross_keys_values(&self, encoder: &[f32], s: usize) -> Vec<(Vec<f32>, Vec<f32>)> {
+        let cross: Vec<&AttnBlock> = self.layers.iter().filter_map(|l| l.crossattention.as_ref()).collect();
+        let h = self.config.hidden_size;
+        let mut kv: Vec<(Vec<f32>, Vec<f32>)> = cross.iter().map(|_| (vec![0.0; s * h], vec![0.0; s * h])).collect();
+        let layers: Vec<&Linear> = cross.iter().flat_map(|c| [&c.key, &c.value]).collect();
+        let mut ys: Vec<&mut [f32]> = kv.iter_mut().flat_map(|(k, v)| [&mut k[..], &mut v[..]]).collect();
+        Linear::forward_shared(&layers, encoder, s, &mut ys);
+        kv
+    }
+
     fn forward_inner(&self, queries: &[f32], nq: usize, encoder: &[f32], s: usize) -> Vec<f32> {
         let heads = self.config.num_attention_heads;
         let mut x = queries[..nq * self.config.hidden_size].to_vec();
         self.layernorm.forward(&mut x);
+        let cross_kv = self.cross_keys_values(encoder, s);
+        let mut cross_kv = cross_kv.iter();
         for layer in &self.layers {
             layer.attention.forward(&mut x, nq, None, heads);
             if let Some(cross) = &layer.crossattention {
-                cross.forward(&mut x, nq, Some((encoder, s)), heads);
+                let (k, v) = cross_kv.next().expect("one key/value pair per cross-attention layer");
+                cross.forward(&mut x, nq, Some((k, v, s)), heads);
             }
             let mut hmid = layer.intermediate.forward(&x, nq);
             ops::gelu(&mut hmid);
@@ -210,5 +226,86 @@ impl QFormer {
             layer.output_norm.forward(&mut x);
         }
         x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::Weight;
+    use avblip_tensor::Buffer;
+
+    /// A 64-bit LCG, values in [-0.25, 0.25).
+    struct Rng(u64);
+    impl Rng {
+        fn vec(&mut self, n: usize) -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                    ((self.0 >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.5
+                })
+                .collect()
+        }
+        fn linear(&mut self, n_in: usize, n_out: usize) -> Linear {
+            let (w, b) = (self.vec(n_in * n_out), self.vec(n_out));
+            Linear { weight: Weight::F32(Buffer::owned(w)), bias: Some(Buffer::owned(b)), n_out, n_in }
+        }
+        fn norm(&mut self, d: usize) -> LayerNorm {
+            let w = self.vec(d).iter().map(|v| 1.0 + v).collect();
+            LayerNorm { weight: Some(Buffer::owned(w)), bias: Some(Buffer::owned(self.vec(d))), d, eps: 1e-12 }
+        }
+        fn block(&mut self, h: usize, kv_in: usize) -> AttnBlock {
+            AttnBlock {
+                query: self.linear(h, h),
+                key: self.linear(kv_in, h),
+                value: self.linear(kv_in, h),
+                dense: self.linear(h, h),
+                norm: self.norm(h),
+            }
+        }
+    }
+
+    /// The keys and values of all cross-attention layers, projected in one
+    /// pass before the first layer, reach their own layers: the forward
+    /// equals one that projects them layer by layer, bit for bit (4 layers,
+    /// cross-attention in layers 0 and 2, each with its own weights).
+    #[test]
+    fn cross_attention_keys_values_reach_their_layers() {
+        let (h, f, e, heads, nq, s) = (16, 32, 8, 2, 4, 5);
+        let config: QFormerConfig = serde_json::from_value(serde_json::json!({
+            "hidden_size": h, "num_hidden_layers": 4, "num_attention_heads": heads,
+            "intermediate_size": f, "encoder_hidden_size": e, "cross_attention_frequency": 2,
+        }))
+        .unwrap();
+        let mut rng = Rng(7);
+        let layers = (0..4)
+            .map(|i| QFormerLayer {
+                attention: rng.block(h, h),
+                crossattention: (i % 2 == 0).then(|| rng.block(h, e)),
+                intermediate: rng.linear(h, f),
+                output: rng.linear(f, h),
+                output_norm: rng.norm(h),
+            })
+            .collect();
+        let qf = QFormer { config, layernorm: rng.norm(h), layers };
+        let (queries, enc) = (rng.vec(nq * h), rng.vec(s * e));
+        let got = qf.forward(&queries, nq, &enc, s);
+
+        let mut x = queries.clone();
+        qf.layernorm.forward(&mut x);
+        for layer in &qf.layers {
+            layer.attention.forward(&mut x, nq, None, heads);
+            if let Some(cross) = &layer.crossattention {
+                let (k, v) = (cross.key.forward(&enc, s), cross.value.forward(&enc, s));
+                cross.forward(&mut x, nq, Some((&k, &v, s)), heads);
+            }
+            let mut hmid = layer.intermediate.forward(&x, nq);
+            ops::gelu(&mut hmid);
+            let out = layer.output.forward(&hmid, nq);
+            ops::add_inplace(&mut x, &out);
+            layer.output_norm.forward(&mut x);
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&x));
     }
 }
