@@ -36,6 +36,14 @@
 //! the top one offset by 128 like the weights above ([`TileDigits::Fused`]).
 //! Their sums are the same integers.
 //!
+//! AVX2 has no byte dot product that cannot saturate (`vpmaddubsw` adds
+//! two `u8 · i8` products into an i16), so its kernel
+//! (`x86_64_avx2::gemv_fixed`) splits `x_q` into two 12-bit words instead,
+//! `x_q = lo + 2¹²·hi` with `lo ∈ [0, 4095]` and `hi ∈ [−2048, 2047]`
+//! ([`FixedX::pack_words`]), and multiplies them with the weights widened
+//! to i16 (`vpmaddwd`: two `i16 · i16` products into an i32, exact). The
+//! sums are the same integers, so its outputs are the twin's too.
+//!
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
 
@@ -90,6 +98,12 @@ pub(crate) const MAX_M_I4: usize = 1;
 /// Longest row the kernels accept: each digit's sum over `k` products
 /// (`|d · q| ≤ 255 · 128`) must fit an i32 (`32640 · 65536 < 2³¹`).
 pub(crate) const MAX_K: usize = 1 << 16;
+/// Most activation rows the AVX2 kernel runs on 12-bit words
+/// ([`FixedX::pack_words`]); more go to the f32 GEMV.
+pub(crate) const MAX_M_AVX2: usize = 1;
+/// Words per row of [`FixedX::pack_words`] are padded with zeros to a
+/// multiple of this (16 i16 lanes, one `ymm`).
+pub(crate) const WORD_PAD: usize = 16;
 
 /// `m` activation rows as 24-bit fixed point, for [`gemv_i8`] and the VNNI
 /// kernel. See the module docs.
@@ -105,6 +119,9 @@ pub(crate) struct FixedX {
     scale: Vec<f64>,
     /// Per row: `Σ_j d₂[j]`.
     top_sum: Vec<i32>,
+    /// Per row, the two word planes of [`FixedX::pack_words`] (`lo`, then
+    /// `hi`, each `k` rounded up to [`WORD_PAD`]); empty otherwise.
+    words: Vec<i16>,
     /// The digits as AMX B tiles ([`FixedX::with_tile_digits`]).
     tiles: Option<TileDigits>,
 }
@@ -155,6 +172,35 @@ impl FixedX {
         Some(p)
     }
 
+    /// Packs `x[m, k]` as the 12-bit word planes of the AVX2 kernel
+    /// (`x_q = lo + 2¹²·hi`, see the module docs) instead of the byte
+    /// digits, or `None` as [`FixedX::pack`].
+    pub(crate) fn pack_words(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        let mut p = Self::quantize(x, m, k)?;
+        let kw = p.kw();
+        p.words = take_spare_len(&WORD_BUF, m * 2 * kw, 0);
+        for i in 0..m {
+            let (lo, hi) = p.words[i * 2 * kw..(i + 1) * 2 * kw].split_at_mut(kw);
+            split_words(&p.xq[i * k..(i + 1) * k], lo, hi);
+        }
+        Some(p)
+    }
+
+    /// Padded row length of a word plane (a multiple of [`WORD_PAD`]).
+    pub(crate) fn kw(&self) -> usize {
+        self.k.next_multiple_of(WORD_PAD)
+    }
+
+    /// Row `i`'s word planes `(lo, hi)` ([`FixedX::pack_words`]), `kw` each.
+    ///
+    /// # Panics
+    /// If the rows were packed without them.
+    pub(crate) fn words(&self, i: usize) -> (&[i16], &[i16]) {
+        let kw = self.kw();
+        assert_eq!(self.words.len(), self.m * 2 * kw, "FixedX: no word planes (see pack_words)");
+        self.words[i * 2 * kw..(i + 1) * 2 * kw].split_at(kw)
+    }
+
     /// `x_q` and `s` of every row, without the int8 digit planes (the int4
     /// packing lays its own out), or `None` as [`FixedX::pack`].
     fn quantize(x: &[f32], m: usize, k: usize) -> Option<Self> {
@@ -170,6 +216,7 @@ impl FixedX {
             digits: Vec::new(),
             scale: vec![0.0; m],
             top_sum: vec![0; m],
+            words: Vec::new(),
             tiles: None,
         };
         for (i, row) in x.chunks_exact(k.max(1)).enumerate().take(m) {
@@ -288,12 +335,14 @@ thread_local! {
     static XQ_BUF: RefCell<Vec<Vec<i32>>> = const { RefCell::new(Vec::new()) };
     static DIGIT_BUF: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
     static FUSED_BUF: RefCell<Vec<Vec<u32>>> = const { RefCell::new(Vec::new()) };
+    static WORD_BUF: RefCell<Vec<Vec<i16>>> = const { RefCell::new(Vec::new()) };
 }
 
 impl Drop for FixedX {
     fn drop(&mut self) {
         give_back(&XQ_BUF, std::mem::take(&mut self.xq));
         give_back(&DIGIT_BUF, std::mem::take(&mut self.digits));
+        give_back(&WORD_BUF, std::mem::take(&mut self.words));
         if let Some(TileDigits::Fused(b) | TileDigits::Dense(b)) = self.tiles.take() {
             give_back(&FUSED_BUF, b);
         }
@@ -433,6 +482,18 @@ fn split_digits_body(xq: &[i32], planes: &mut [u8], kp: usize) -> i32 {
     top_sum
 }
 
+/// Splits `xq` into the word planes `lo = x_q mod 2¹²` and `hi = x_q >> 12`
+/// (arithmetic), zeros past `xq.len()`.
+fn split_words(xq: &[i32], lo: &mut [i16], hi: &mut [i16]) {
+    for ((l, h), &q) in lo.iter_mut().zip(hi.iter_mut()).zip(xq) {
+        *l = (q & 0xFFF) as i16;
+        *h = (q >> 12) as i16; // |x_q| < 2²³: in [-2048, 2047]
+    }
+    let k = xq.len();
+    lo[k..].fill(0);
+    hi[k..].fill(0);
+}
+
 /// `1.5 · 2⁵²`: adding it to `|v| < 2⁵¹` rounds `v` to an integer (ties to
 /// even) and leaves it in the low mantissa bits (`f64::round_ties_even` is
 /// a libm call on baseline x86-64, which has no SSE4.1 `roundsd`).
@@ -490,6 +551,7 @@ impl FixedI4 {
             let xq = &fx.xq[i * k..(i + 1) * k];
             let pl = &mut planes[i * DIGITS * plane..(i + 1) * DIGITS * plane];
             let cr = &mut corr[i * 4 * padded..(i + 1) * 4 * padded];
+            block_corrections(xq, cr);
             // Block b (32 weights) of step s = b / 4, slot jb = b % 4: weights
             // 0..16 at plane offset 128s + 16jb, weights 16..32 at + 64. Both
             // halves' weights 4l..4l + 4 fall in lane 4jb + l of the step.
@@ -503,10 +565,28 @@ impl FixedI4 {
                         }
                     }
                 }
-                cr[b] = blk.iter().fold(0i32, |a, &q| a.wrapping_add(q)).wrapping_mul(8);
             }
         }
         Some(FixedI4 { x: fx, steps, planes, corr })
+    }
+
+    /// Packs `x[m, k]` (`k % 32 == 0`) for the AVX2 kernel
+    /// (`x86_64_avx2::gemv_fixed_i4`): the word planes of
+    /// [`FixedX::pack_words`] in weight order, no digit planes, and the
+    /// same block corrections (padded to a multiple of 8 blocks); `None` as
+    /// [`FixedX::pack`].
+    pub(crate) fn pack_words(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        if !k.is_multiple_of(32) {
+            return None;
+        }
+        let fx = FixedX::pack_words(x, m, k)?;
+        let steps = k.div_ceil(128);
+        let padded = steps.next_multiple_of(2);
+        let mut corr = vec![0i32; m * 4 * padded];
+        for i in 0..m {
+            block_corrections(&fx.xq[i * k..(i + 1) * k], &mut corr[i * 4 * padded..(i + 1) * 4 * padded]);
+        }
+        Some(FixedI4 { x: fx, steps, planes: Vec::new(), corr })
     }
 
     /// The fixed-point rows (scales, `x_q`).
@@ -536,6 +616,14 @@ impl FixedI4 {
     pub(crate) fn finish(&self, i: usize, acc: [f64; 8]) -> f32 {
         let sum4 = |a: &[f64]| (a[0] + a[1]) + (a[2] + a[3]);
         ((sum4(&acc[..4]) + sum4(&acc[4..])) * self.x.scale[i]) as f32
+    }
+}
+
+/// `cr[b] = 8 · Σ x_q` over each 32-weight block `b` of one row, in
+/// wrapping 32-bit arithmetic (see [`FixedI4`]); the rest of `cr` stays 0.
+fn block_corrections(xq: &[i32], cr: &mut [i32]) {
+    for (c, blk) in cr.iter_mut().zip(xq.chunks_exact(32)) {
+        *c = blk.iter().fold(0i32, |a, &q| a.wrapping_add(q)).wrapping_mul(8);
     }
 }
 
@@ -650,6 +738,19 @@ mod tests {
         }
     }
 
+    /// The most activation rows `kernel` runs in fixed point for rows of
+    /// `k`, and the fewest it runs on digit tiles (none: above the most).
+    fn fixed_rows(kernel: &Kernel, k: usize) -> (usize, usize) {
+        let name = kernel.decode_name(QuantScheme::Int8 { group: 0 });
+        if name.contains("amx") {
+            (MAX_M_TILES, 2)
+        } else if name.contains("avx2") {
+            (MAX_M_AVX2, MAX_M_AVX2 + 1)
+        } else {
+            (max_m_vnni(k), MAX_M + 1)
+        }
+    }
+
     /// Every kernel that packs fixed-point activations gives the twin's
     /// outputs bit for bit: tails (`k % 64`), 1..8 activation rows, weight
     /// rows that do not fill a block, and the full int8 range (±127).
@@ -674,19 +775,20 @@ mod tests {
                             continue;
                         }
                         // The kernels take any m (VNNI planes in passes of two rows, fused
-                        // digits up to 5, tiles up to 16); calls only send m <= max_m_vnni(k)
-                        // (VNNI) or MAX_M_TILES.
-                        let amx = name.contains("amx");
-                        let max_m = if amx { MAX_M_TILES } else { max_m_vnni(k) };
+                        // digits up to 5, tiles up to 16, AVX2 words row by row); calls only
+                        // send m <= max_m_vnni(k) (VNNI), MAX_M_TILES or MAX_M_AVX2.
+                        let (max_m, min_fused) = fixed_rows(kernel, k);
                         let packed = kernel.pack_gemv_x(scheme, &x, m, k);
                         assert_eq!(packed.is_some(), m <= max_m, "{name} m={m}");
-                        let min_fused = if amx { 2 } else { MAX_M + 1 };
                         assert_eq!(
                             matches!(&packed, Some(Packed::I8(p)) if p.tile_digits().is_some()),
                             (min_fused..=max_m).contains(&m) && k % 64 == 0,
                             "{name} m={m} k={k}: digit tiles"
                         );
-                        let xk = packed.unwrap_or_else(|| Packed::I8(FixedX::pack(&x, m, k).unwrap()));
+                        let repack = || {
+                            if name.contains("avx2") { FixedX::pack_words(&x, m, k) } else { FixedX::pack(&x, m, k) }
+                        };
+                        let xk = packed.unwrap_or_else(|| Packed::I8(repack().unwrap()));
                         let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
                         assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
@@ -697,6 +799,42 @@ mod tests {
         let fixed: Vec<_> = kernels.iter().map(|k| k.decode_name(scheme)).filter(|n| n.contains("fx24")).collect();
         eprintln!("fixed-point GEMV: {cases} kernel cases ({fixed:?} on this host)");
         assert_eq!(cases > 0, !fixed.is_empty());
+    }
+
+    /// At the longest rows (`MAX_K`), with every weight ±127 and every
+    /// activation at the row's maximum (`x_q = QMAX`, the largest digits and
+    /// words), each fixed-point kernel's partial sums still fit their lanes:
+    /// outputs equal the twin's, bit for bit. One row and the largest row
+    /// count of each kernel.
+    #[test]
+    fn fixed_point_sums_do_not_overflow_at_max_k() {
+        let scheme = QuantScheme::Int8 { group: 0 };
+        let kernels: Vec<Kernel> = available_kernels()
+            .into_iter()
+            .filter_map(Kernel::new)
+            .filter(|k| k.decode_name(scheme).contains("fx24"))
+            .collect();
+        let (n, k) = (5, MAX_K);
+        let mut w = vec![1.0f32; n * k];
+        w[k..2 * k].fill(-1.0); // row 1 all −127; row 4 mixed
+        for (j, v) in w[4 * k..].iter_mut().enumerate() {
+            *v = if j % 3 == 0 { -1.0 } else { 1.0 };
+        }
+        let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+        for kernel in &kernels {
+            let name = kernel.decode_name(scheme);
+            for m in [1, fixed_rows(kernel, k).0] {
+                let mut x = vec![2.5f32; m * k];
+                x[k..].fill(-2.5); // rows after the first at −max
+                let packed = kernel.pack_gemv_x(scheme, &x, m, k).expect("packed");
+                let twin = FixedX::pack(&x, m, k).unwrap();
+                let want = outputs(m, n, |o| gemv_i8(&twin, q.rows(0, n), o));
+                let full = k as f32 * 2.5; // Σ 1.0 · 2.5, the top of the range
+                assert!((want[0][0] - full).abs() <= 1e-5 * full && (want[0][1] + full).abs() <= 1e-5 * full);
+                let got = outputs(m, n, |o| kernel.gemv_fixed(&packed, q.rows(0, n), o));
+                assert_same_bits(&got, &want, &format!("{name} m={m} k={k}"));
+            }
+        }
     }
 
     /// The AMX-INT8 prefill GEMM gives the twin's outputs bit for bit: one
@@ -810,11 +948,12 @@ mod tests {
                         if !name.contains("fx24") {
                             continue;
                         }
-                        // The kernel's own packing where it takes the rows, else the
-                        // VNNI layout (the kernel runs any m).
+                        // The kernel's own packing where it takes the rows, else its
+                        // layout (VNNI digit planes or AVX2 words; the kernels run any m).
                         let own = kernel.pack_gemv_x(scheme, &x, m, k);
                         assert_eq!(own.is_some(), m <= MAX_M_I4, "{name} m={m}");
-                        let xk = own.unwrap_or_else(|| Packed::I4(FixedI4::pack(&x, m, k).unwrap()));
+                        let pack = if name.contains("avx2") { FixedI4::pack_words } else { FixedI4::pack };
+                        let xk = own.unwrap_or_else(|| Packed::I4(pack(&x, m, k).unwrap()));
                         let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
                         assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
                         cases += 1;
@@ -906,12 +1045,18 @@ mod tests {
         assert!(FixedX::pack(&vec![1.0f32; MAX_K + 1], 1, MAX_K + 1).is_none());
         let p = FixedX::pack(&[0.0f32; 64], 1, 64).unwrap();
         assert!(p.planes(0).iter().all(|&b| b == 0) && p.finish(0, p.combine(0, [0; DIGITS]), 3.0) == 0.0);
-        // A kernel without VNNI never packs; one with it packs int8 per-channel only.
+        // The scalar kernel never packs; AVX2 packs one row of per-channel
+        // int8 (as words), VNNI more; none packs other int8 or float schemes.
         for kind in available_kernels() {
             let kernel = Kernel::new(kind).unwrap();
-            let x = [0.25f32; 64];
-            if kind == KernelKind::Scalar || kind == KernelKind::Avx2 {
-                assert!(kernel.pack_gemv_x(QuantScheme::Int8 { group: 0 }, &x, 1, 64).is_none());
+            let x = [0.25f32; 128];
+            let int8 = |m| kernel.pack_gemv_x(QuantScheme::Int8 { group: 0 }, &x, m, 64);
+            if kind == KernelKind::Scalar {
+                assert!(int8(1).is_none());
+            }
+            if kind == KernelKind::Avx2 {
+                assert!(matches!(int8(1), Some(Packed::I8(p)) if p.words(0).0.len() == 64));
+                assert!(int8(2).is_none());
             }
             assert!(kernel.pack_gemv_x(QuantScheme::Int8 { group: 64 }, &x, 1, 64).is_none());
             assert!(kernel.pack_gemv_x(QuantScheme::F32, &x, 1, 64).is_none());

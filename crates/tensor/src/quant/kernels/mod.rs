@@ -19,7 +19,10 @@
 //!   (`amx`: VNNI for one row, tiles for beams). Exact integer sums, so both
 //!   are bit-identical to the scalar twin `fixed::gemv_i8`, and within
 //!   `2⁻²⁴ · max|x| · Σ|w|` of the f32 product. Int4 with group 32 runs
-//!   one row that way on VNNI (`fixed::gemv_i4g` is its twin).
+//!   one row that way on VNNI (`fixed::gemv_i4g` is its twin). With AVX2
+//!   only, one row of int8 or of int4-g32 runs on the same integers as
+//!   12-bit words (`vpmaddwd`, `x86_64-i8fx24-avx2`, `x86_64-i4fx24-avx2`),
+//!   so their decode is bit-identical across all of these kernels.
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
 //!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
 //!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
@@ -254,6 +257,10 @@ impl Kernel {
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), QuantScheme::Int8 { group: 0 }) if isa.avx512().has_vnni() => "x86_64-i8fx24-avx512vnni",
             #[cfg(target_arch = "x86_64")]
+            (Inner::Avx2(_), QuantScheme::Int8 { group: 0 }) => "x86_64-i8fx24-avx2",
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Avx2(_), QuantScheme::Int4 { group: 32 }) => "x86_64-i4fx24-avx2",
+            #[cfg(target_arch = "x86_64")]
             (Inner::Avx512(isa), QuantScheme::Int4 { group: 32 }) if isa.has_vnni() => "x86_64-i4fx24-avx512vnni",
             #[cfg(target_arch = "x86_64")]
             (Inner::Amx(isa), QuantScheme::Int4 { group: 32 }) if isa.avx512().has_vnni() => "x86_64-i4fx24-avx512vnni",
@@ -267,8 +274,18 @@ impl Kernel {
     /// `k` finite values: `None` on the f32 GEMV ([`Kernel::gemv`]), else in
     /// fixed point, `Some(true)` with the digits laid out as tiles
     /// ([`fixed::TileDigits`]: AMX-INT8 for 2..=8 rows, VNNI's fused digits
-    /// for 3..=5).
+    /// for 3..=5). With AVX2 only, per-channel int8 for up to
+    /// [`fixed::MAX_M_AVX2`] rows (`Some(false)`: 12-bit word planes).
     fn fixed_plan(&self, scheme: QuantScheme, m: usize, k: usize) -> Option<bool> {
+        #[cfg(target_arch = "x86_64")]
+        if let Inner::Avx2(_) = self.inner {
+            let rows = match scheme {
+                QuantScheme::Int8 { group: 0 } => fixed::MAX_M_AVX2,
+                QuantScheme::Int4 { group: 32 } => fixed::MAX_M_I4,
+                _ => 0,
+            };
+            return (1..=rows).contains(&m).then_some(false);
+        }
         // (VNNI, AMX-INT8 tiles)
         let (vnni, tiles) = match self.inner {
             #[cfg(target_arch = "x86_64")]
@@ -336,6 +353,12 @@ impl Kernel {
     pub(crate) fn pack_gemv_x(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::Packed> {
         let tiles = self.fixed_plan(scheme, m, k)?;
         match scheme {
+            #[cfg(target_arch = "x86_64")]
+            QuantScheme::Int8 { .. } if matches!(self.inner, Inner::Avx2(_)) => {
+                fixed::FixedX::pack_words(x, m, k).map(fixed::Packed::I8)
+            }
+            #[cfg(target_arch = "x86_64")]
+            _ if matches!(self.inner, Inner::Avx2(_)) => fixed::FixedI4::pack_words(x, m, k).map(fixed::Packed::I4),
             QuantScheme::Int8 { .. } => {
                 let xp = fixed::FixedX::pack(x, m, k)?;
                 Some(fixed::Packed::I8(if tiles { xp.with_tile_digits() } else { xp }))
@@ -363,6 +386,10 @@ impl Kernel {
     /// as [`Kernel::gemv`].
     pub(crate) fn gemv_fixed(&self, xp: &fixed::Packed, w: Rows<'_>, out: &mut [&mut [f32]]) {
         match (self.inner, xp) {
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Avx2(isa), fixed::Packed::I8(xp)) => x86_64_avx2::gemv_fixed(isa, xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Avx2(isa), fixed::Packed::I4(xp)) => x86_64_avx2::gemv_fixed_i4(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx512(isa), fixed::Packed::I8(xp)) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]

@@ -14,6 +14,7 @@
 
 use core::arch::x86_64::*;
 
+use super::fixed::{FixedI4, FixedX};
 use crate::quant::format::Rows;
 
 /// Proof that the CPU supports AVX2, FMA and F16C.
@@ -565,4 +566,375 @@ pub(super) fn dequant(_isa: Avx2Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
     super::check_rows(k, w, dst.len() / k);
     // SAFETY: `_isa` proves the target features; `check_rows` passed.
     unsafe { dequant_impl(k, w, dst) }
+}
+
+/// Weight rows per block of [`dot_rows_words`]: 4 rows × 2 words = 8
+/// accumulators, plus the 2 word vectors and a weight vector, in the 16
+/// `ymm` registers.
+const FX_RB: usize = 4;
+/// Weights per chunk of [`dot_rows_words`], after which its i32 lanes are
+/// added into i64: each lane takes one `vpmaddwd` pair per 16 weights,
+/// `|q₀·lo₀ + q₁·lo₁| ≤ 2 · 128 · 4095 = 1 048 320`, and `2048` of them
+/// (32768 weights) stay below 2³¹ (`2 146 959 360`); the `hi` words
+/// (`|hi| ≤ 2048`) half of that.
+const FX_CHUNK: usize = 32768;
+
+// Prefetch: the kernels below ask for the weights of the rows after the
+// ones they work on into L2, because short rows (2560 bytes for OPT-2.7B's
+// q/k/v/o and fc1) leave the hardware prefetcher too little of each row to
+// ramp up on. Zen 2, 2 threads, weights from DRAM (16 or 4 distinct
+// matrices in turn, a temporary harness, two rounds each, GB/s):
+//
+// | int8, prefetch | 2560² | 10240 × 2560 | 2560 × 10240 |
+// |---|---|---|---|
+// | 512 bytes ahead in the row, L1 | 17.3 / 17.9 | 17.3 / 19.2 | 24.9 / 27.3 |
+// | the next block, L2 (kept) | 19.2 / 22.2 | 23.6 / 24.7 | 31.2 / 30.3 |
+// | the next block, L1 | 22.1 / 22.4 | 24.9 / 23.9 | 26.5 / 30.5 |
+// | 512 ahead, L1, and the next block, L2 | 21.5 / 21.9 | 24.9 / 24.1 | 29.3 / 29.4 |
+//
+// (One matrix over and over, partly from L3: 25.8 GB/s at 10240 × 2560
+// without prefetch, 30–32 with 512 bytes ahead.)
+//
+// End to end (`avblip bench`, OPT-2.7B int8, alternating): 8.22 / 8.39 /
+// 8.10 tok/s with 512 bytes ahead in the row, 11.34 / 10.81 / 11.21 with the
+// next block into L2. Int4 (one row at a time), the same three shapes: none
+// 11.8–13.0 / 13.5–13.6 / 13.0–13.5, one row ahead 14.2–14.7 / 15.6–15.9 /
+// 15.7–16.1, two rows ahead (kept) 14.9–15.0 / 16.0–16.2 / 16.3, four
+// 15.1–15.2 / 16.2–16.6 / 15.8–16.3.
+
+/// Rows ahead that [`dot_rows_i4g_words`] prefetches.
+const I4_PF_ROWS: usize = 2;
+
+/// Adds the 8 i32 lanes of `v` as i64.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+fn hsum_i64(v: __m256i) -> i64 {
+    let mut t = [0i32; 8];
+    // SAFETY: `t` has room for 8 i32.
+    unsafe { _mm256_storeu_si256(t.as_mut_ptr().cast(), v) };
+    t.iter().map(|&x| i64::from(x)).sum()
+}
+
+/// `Σ_j q[r][j] · x_q[j]` (exact) for `RB` int8 weight rows of stride `k`
+/// and one activation row given as its word planes `lo`, `hi` (`x_q = lo +
+/// 2¹²·hi`, zero-padded to a multiple of 16): per 16 weights, one widening
+/// to i16 (`vpmovsxbw`) and one `vpmaddwd` per word and row. The last
+/// `k % 16` weights of each row go through a zero-padded copy.
+///
+/// # Safety
+/// `w..w + RB·k` readable; `lo` and `hi` readable for `k` rounded up to 16;
+/// features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_words<const RB: usize>(lo: *const i16, hi: *const i16, k: usize, w: *const i8) -> [i64; RB] {
+    let mut tot = [0i64; RB];
+    let mut c0 = 0;
+    while c0 < k {
+        let c1 = (c0 + FX_CHUNK).min(k);
+        let mut al = [_mm256_setzero_si256(); RB];
+        let mut ah = [_mm256_setzero_si256(); RB];
+        let mut j = c0;
+        while j + 16 <= c1 {
+            if j % 64 == 0 {
+                for r in 0..RB {
+                    // The same weights of the next block into L2. A hint only: past
+                    // the task's last block it is another task's rows, or none.
+                    _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add((RB + r) * k + j).cast());
+                }
+            }
+            // SAFETY: weights j..j + 16 of each row r, inside it (j + 16 <= k).
+            let wv =
+                core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * k + j).cast()) }));
+            // SAFETY: j + 16 <= k: inside the planes.
+            unsafe { words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah) };
+            j += 16;
+        }
+        if j < c1 {
+            // Only the row's last chunk ends before a multiple of 16.
+            let len = c1 - j;
+            let wv = core::array::from_fn(|r| {
+                // SAFETY: weights j..k of row r (len < 16 of them).
+                let buf = unsafe { pad16(w.add(r * k + j), len) };
+                // SAFETY: 16 bytes of a stack buffer.
+                _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
+            });
+            // SAFETY: j + 16 <= k rounded up to 16: inside the padded planes.
+            unsafe { words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah) };
+        }
+        for r in 0..RB {
+            tot[r] += hsum_i64(al[r]) + (hsum_i64(ah[r]) << 12);
+        }
+        c0 = c1;
+    }
+    tot
+}
+
+/// One 16-weight step of [`dot_rows_words`]: `al[r] += vpmaddwd(wv[r], lo)`,
+/// `ah[r] += vpmaddwd(wv[r], hi)`.
+///
+/// # Safety
+/// `lo..lo+16` and `hi..hi+16` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn words_step<const RB: usize>(
+    lo: *const i16,
+    hi: *const i16,
+    wv: [__m256i; RB],
+    al: &mut [__m256i; RB],
+    ah: &mut [__m256i; RB],
+) {
+    // SAFETY: 16 readable i16 each (the contract).
+    let (l, h) = unsafe { (_mm256_loadu_si256(lo.cast()), _mm256_loadu_si256(hi.cast())) };
+    for r in 0..RB {
+        al[r] = _mm256_add_epi32(al[r], _mm256_madd_epi16(wv[r], l));
+        ah[r] = _mm256_add_epi32(ah[r], _mm256_madd_epi16(wv[r], h));
+    }
+}
+
+/// Copies `len < 16` bytes into a zero-padded buffer.
+///
+/// # Safety
+/// `p..p+len` readable.
+#[inline]
+unsafe fn pad16(p: *const i8, len: usize) -> [i8; 16] {
+    let mut buf = [0i8; 16];
+    // SAFETY: the caller guarantees `len` readable bytes; len < 16.
+    unsafe { core::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), len) };
+    buf
+}
+
+/// Per-channel int8 decode GEMV on fixed-point activations
+/// (`x86_64-i8fx24-avx2`): `out[i][r] = xp.finish(i, Σ_j q[r][j] · x_q[i][j],
+/// s[r])`, the integer sums exact, so bit-identical to the scalar twin
+/// `fixed::gemv_i8` (and to the VNNI and AMX kernels). `xp` must hold the
+/// word planes ([`FixedX::pack_words`]).
+///
+/// Widening each weight to f32 costs the f32 GEMV a `vpmovsxbd` and a
+/// `vcvtdq2ps` per 8 weights; here one `vpmovsxbw` per 16 feeds two
+/// `vpmaddwd`. Zen 2, one thread, weights in L2 (a temporary harness):
+/// 25.8 against 17.7 Gweights/s.
+///
+/// # Panics
+/// If `w` is not per-channel int8, `xp` has no word planes or another
+/// number of rows than `out`, or as [`gemv`].
+pub(super) fn gemv_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let Rows::I8(q, s) = w else { panic!("gemv_fixed: per-channel int8 weights only") };
+    let (m, k) = (out.len(), xp.k());
+    assert_eq!(m, xp.m(), "gemv_fixed: {m} output rows for {} activation rows", xp.m());
+    if m == 0 {
+        return;
+    }
+    let n = out[0].len();
+    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
+    super::check_rows(k, w, n);
+    for (i, o) in out.iter_mut().enumerate() {
+        let (lo, hi) = xp.words(i);
+        assert!(lo.len() >= k.next_multiple_of(16) && hi.len() == lo.len(), "gemv_fixed: word planes");
+        let mut r0 = 0;
+        while r0 < n {
+            let p = q[r0 * k..].as_ptr();
+            // SAFETY: `_isa` proves the features; `check_rows` gives rows
+            // r0..r0 + RB (< n) their k weights; the planes were asserted.
+            let rb = unsafe {
+                if r0 + FX_RB <= n {
+                    let d = dot_rows_words::<FX_RB>(lo.as_ptr(), hi.as_ptr(), k, p);
+                    for (r, d) in d.into_iter().enumerate() {
+                        o[r0 + r] = xp.finish(i, d, s[r0 + r]);
+                    }
+                    FX_RB
+                } else {
+                    let [d] = dot_rows_words::<1>(lo.as_ptr(), hi.as_ptr(), k, p);
+                    o[r0] = xp.finish(i, d, s[r0]);
+                    1
+                }
+            };
+            r0 += rb;
+        }
+    }
+}
+
+/// `Σ u · x_q` over one int4 block (32 weights, 16 bytes at `w`) as 8
+/// lanes of 4 products each (`u = q + 8`, the stored nibble), wrapping
+/// i32: the low nibbles (weights 0..16) against words `j..j + 16`, the
+/// high ones against `j + 16..j + 32`, each word plane by `vpmaddwd`, then
+/// `lo + 2¹²·hi` per lane (`|·| < 4 · 15 · 2²³`, so exact).
+///
+/// # Safety
+/// `w..w+16` readable, `lo..lo+32` and `hi..hi+32` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn i4_block_words(w: *const u8, lo: *const i16, hi: *const i16) -> __m256i {
+    // SAFETY: the caller guarantees the 16 weight bytes and 32 words of each plane.
+    unsafe {
+        // Bytes 0..8 zero-extended to words in the low half, 8..16 in the
+        // high half: one in-lane shuffle of the block broadcast to both
+        // halves (`vpmovzxbw ymm` crosses lanes).
+        #[rustfmt::skip]
+        let widen = _mm256_setr_epi8(
+            0, -1, 1, -1, 2, -1, 3, -1, 4, -1, 5, -1, 6, -1, 7, -1,
+            8, -1, 9, -1, 10, -1, 11, -1, 12, -1, 13, -1, 14, -1, 15, -1,
+        );
+        let v = _mm256_shuffle_epi8(_mm256_broadcastsi128_si256(_mm_loadu_si128(w.cast())), widen);
+        let (u0, u1) = (_mm256_and_si256(v, _mm256_set1_epi16(0xF)), _mm256_srli_epi16::<4>(v));
+        let l = _mm256_add_epi32(
+            _mm256_madd_epi16(u0, _mm256_loadu_si256(lo.cast())),
+            _mm256_madd_epi16(u1, _mm256_loadu_si256(lo.add(16).cast())),
+        );
+        let h = _mm256_add_epi32(
+            _mm256_madd_epi16(u0, _mm256_loadu_si256(hi.cast())),
+            _mm256_madd_epi16(u1, _mm256_loadu_si256(hi.add(16).cast())),
+        );
+        _mm256_add_epi32(l, _mm256_slli_epi32::<12>(h))
+    }
+}
+
+/// The block sums of blocks `b0..b0 + 8` of `RB` rows in two halves:
+/// per row, `[u0, u1]` with `u_h` holding, per 128-bit half, the sums of
+/// blocks `4h..4h + 4` over that half's lanes. Blocks from `b0 + nbi` on are
+/// zeros (`FULL`: all 8 exist).
+///
+/// # Safety
+/// Blocks `b0..b0 + nbi` of each row (stride `k/2` bytes) readable, with
+/// their words; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn block_quads<const RB: usize, const FULL: bool>(
+    lo: *const i16,
+    hi: *const i16,
+    k: usize,
+    w: *const u8,
+    b0: usize,
+    nbi: usize,
+) -> [[__m256i; 2]; RB] {
+    // No closures: they would not inherit the target features.
+    let mut quads = [[_mm256_setzero_si256(); 2]; RB];
+    for (r, quad) in quads.iter_mut().enumerate() {
+        let mut c = [_mm256_setzero_si256(); 8];
+        for (bi, c) in c.iter_mut().enumerate() {
+            if FULL || bi < nbi {
+                let b = b0 + bi;
+                // SAFETY: block b of row r and its words (the contract).
+                *c = unsafe { i4_block_words(w.add(r * k / 2 + 16 * b), lo.add(32 * b), hi.add(32 * b)) };
+            }
+        }
+        for (h, u) in quad.iter_mut().enumerate() {
+            let p0 = _mm256_hadd_epi32(c[4 * h], c[4 * h + 1]);
+            let p1 = _mm256_hadd_epi32(c[4 * h + 2], c[4 * h + 3]);
+            *u = _mm256_hadd_epi32(p0, p1);
+        }
+    }
+    quads
+}
+
+/// `RB` weight rows of [`gemv_fixed_i4`] (stride `k/2` bytes, scales
+/// stride `k/32`): per row, the eight f64 partial sums `acc[b % 8] =
+/// fma(D_b, s_b, acc[b % 8])` of the twin `fixed::gemv_i4g`, eight blocks
+/// at a time: their exact block sums `D_b = Σ u · x_q − corr_b` in one
+/// vector, to f64, and two `vfmadd` with the 8 scales.
+///
+/// [`gemv_fixed_i4`] runs one row at a time: two rows sharing the word loads spilled the block sums and ran at 70 %
+/// of the speed (Zen 2, one thread, weights in L2, a temporary harness:
+/// 10.4 against 14.9 Gweights/s).
+///
+/// # Safety
+/// Rows `w..w + RB·k/2` and scales `s..s + RB·k/32` readable; the word
+/// planes `lo`, `hi` hold `k` words each; `corr` holds `k/32` rounded up to
+/// 8 values; `k % 32 == 0`; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn dot_rows_i4g_words<const RB: usize>(
+    lo: *const i16,
+    hi: *const i16,
+    corr: *const i32,
+    k: usize,
+    w: *const u8,
+    s: *const u16,
+) -> [[f64; 8]; RB] {
+    let nb = k / 32;
+    let mut a0 = [_mm256_setzero_pd(); RB];
+    let mut a1 = [_mm256_setzero_pd(); RB];
+    let mut b0 = 0;
+    while b0 < nb {
+        let nbi = (nb - b0).min(8);
+        // The same 256 weights two rows ahead into L2 (a hint only, as in
+        // `dot_rows_words`).
+        for r in 0..RB {
+            for line in [0, 64] {
+                let p = w.wrapping_add((I4_PF_ROWS + r) * k / 2 + 16 * b0 + line);
+                _mm_prefetch::<_MM_HINT_T1>(p.cast());
+            }
+        }
+        // SAFETY: blocks b0..b0 + nbi of every row and their words (the contract).
+        let quads = unsafe {
+            if nbi == 8 {
+                block_quads::<RB, true>(lo, hi, k, w, b0, 8)
+            } else {
+                block_quads::<RB, false>(lo, hi, k, w, b0, nbi)
+            }
+        };
+        // SAFETY: corr holds nb rounded up to 8 values.
+        let cv = unsafe { _mm256_loadu_si256(corr.add(b0).cast()) };
+        for r in 0..RB {
+            let [u0, u1] = quads[r];
+            let sum =
+                _mm256_add_epi32(_mm256_permute2x128_si256::<0x20>(u0, u1), _mm256_permute2x128_si256::<0x31>(u0, u1));
+            let d = _mm256_sub_epi32(sum, cv);
+            let sr = s.wrapping_add(r * nb + b0);
+            let sv = if nbi == 8 {
+                // SAFETY: scales b0..b0 + 8 <= nb of row r.
+                unsafe { _mm_loadu_si128(sr.cast()) }
+            } else {
+                let mut buf = [0u16; 8];
+                // SAFETY: scales b0..nb of row r; missing blocks get scale 0 and D 0 (corr is 0 past nb).
+                unsafe { core::ptr::copy_nonoverlapping(sr, buf.as_mut_ptr(), nbi) };
+                // SAFETY: 16 bytes of a stack buffer.
+                unsafe { _mm_loadu_si128(buf.as_ptr().cast()) }
+            };
+            let sf = _mm256_cvtph_ps(sv);
+            let (s0, s1) =
+                (_mm256_cvtps_pd(_mm256_castps256_ps128(sf)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(sf)));
+            let (d0, d1) =
+                (_mm256_cvtepi32_pd(_mm256_castsi256_si128(d)), _mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(d)));
+            a0[r] = _mm256_fmadd_pd(d0, s0, a0[r]);
+            a1[r] = _mm256_fmadd_pd(d1, s1, a1[r]);
+        }
+        b0 += 8;
+    }
+    let mut acc = [[0.0f64; 8]; RB];
+    for r in 0..RB {
+        // SAFETY: `acc[r]` has room for 8 f64.
+        unsafe {
+            _mm256_storeu_pd(acc[r].as_mut_ptr(), a0[r]);
+            _mm256_storeu_pd(acc[r].as_mut_ptr().add(4), a1[r]);
+        }
+    }
+    acc
+}
+
+/// Int4 (group 32) decode GEMV on fixed-point activations
+/// (`x86_64-i4fx24-avx2`), bit-identical to the scalar twin
+/// `fixed::gemv_i4g` (and to the VNNI kernel). `xp` must come from
+/// [`FixedI4::pack_words`].
+///
+/// # Panics
+/// If `w` is not int4 with group 32, `xp` has no word planes or another
+/// number of rows than `out`, or as [`gemv`].
+pub(super) fn gemv_fixed_i4(_isa: Avx2Isa, xp: &FixedI4, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let Rows::I4G(q, s, 32) = w else { panic!("gemv_fixed_i4: int4 with group 32 only") };
+    let (m, k) = (out.len(), xp.x().k());
+    assert_eq!(m, xp.x().m(), "gemv_fixed_i4: {m} output rows for {} activation rows", xp.x().m());
+    let n = out.first().map_or(0, |o| o.len());
+    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed_i4: output rows differ in length");
+    super::check_rows(k, w, n);
+    let nb = k / 32;
+    for (i, o) in out.iter_mut().enumerate() {
+        let ((lo, hi), corr) = (xp.x().words(i), xp.corr(i));
+        assert!(lo.len() >= k && corr.len() >= nb.next_multiple_of(8), "gemv_fixed_i4: packing");
+        for (r, v) in o.iter_mut().enumerate() {
+            let (row, sc) = (q[r * k / 2..].as_ptr(), s[r * nb..].as_ptr());
+            // SAFETY: `check_rows` passed, so row r < n has its k/2 bytes and
+            // k/32 scales; the planes and corrections were asserted.
+            let [acc] = unsafe { dot_rows_i4g_words::<1>(lo.as_ptr(), hi.as_ptr(), corr.as_ptr(), k, row, sc) };
+            *v = xp.finish(i, acc);
+        }
+    }
 }
