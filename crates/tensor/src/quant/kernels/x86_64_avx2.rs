@@ -340,12 +340,14 @@ pub(super) fn gemv(isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, out: &mut [&m
     super::check_rows(k, w, n);
     // Int4 shares its unpacking (10 operations per 32 weights) across the
     // activation rows: Zen 4 with the AVX2 kernel forced, 5 rows, int4-g32
-    // 4.0–4.5 GiB/s against 2.3–2.6 one row at a time. The formats widened
-    // by one conversion per 8 weights run one activation row at a time, over
-    // the task's block from L2: sharing measured no faster for int8 (6.0–6.4
-    // against 5.9–6.8 GiB/s at 5 × 10240 × 2560) and slower for f16 (7.2–14.6
-    // against 13.1–16.7 at 5 × 2560²), alternating.
-    let mx = if matches!(w, Rows::I4(..) | Rows::I4G(..)) { MX_MAX } else { 1 };
+    // 4.0–4.5 GiB/s against 2.3–2.6 one row at a time. Int8 shares its
+    // widening too: on Zen 2 (which has no AVX-512), 5 × 10240 × 2560 from
+    // DRAM 7.7 against 5.9 GB/s, 5 × 2560² 6.7–8.9 against 6.5 (alternating,
+    // two rounds); on Zen 4 with AVX2 forced it measured no faster (6.0–6.4
+    // against 5.9–6.8 GiB/s at 5 × 10240 × 2560). f16 runs one activation
+    // row at a time, over the task's block from L2: sharing was slower on
+    // Zen 4 (7.2–14.6 against 13.1–16.7 GiB/s at 5 × 2560²).
+    let mx = if matches!(w, Rows::I4(..) | Rows::I4G(..) | Rows::I8(..)) { MX_MAX } else { 1 };
     for (c, outs) in out.chunks_mut(mx).enumerate() {
         let x = &x[c * mx * k..];
         match outs.len() {
