@@ -538,20 +538,35 @@ pub(crate) struct FixedI4 {
 impl FixedI4 {
     /// Packs `x[m, k]` (`k % 32 == 0`), or `None` as [`FixedX::pack`].
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !k.is_multiple_of(32) {
-            return None;
-        }
-        let fx = FixedX::quantize(x, m, k)?;
+        let fx = if k.is_multiple_of(32) { FixedX::quantize(x, m, k)? } else { return None };
+        Some(Self::with_corrections(fx, true))
+    }
+
+    /// Packs `x[m, k]` (`k % 32 == 0`) for the AVX2 kernel
+    /// (`x86_64_avx2::gemv_fixed_i4`): the word planes of
+    /// [`FixedX::pack_words`] in weight order, no digit planes, and the
+    /// same block corrections; `None` as [`FixedX::pack`].
+    pub(crate) fn pack_words(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        let fx = if k.is_multiple_of(32) { FixedX::pack_words(x, m, k)? } else { return None };
+        Some(Self::with_corrections(fx, false))
+    }
+
+    /// The block corrections of `fx`'s rows and, if `digit_planes`, the
+    /// digit planes of the VNNI kernel.
+    fn with_corrections(fx: FixedX, digit_planes: bool) -> Self {
+        let (m, k) = (fx.m, fx.k);
         let steps = k.div_ceil(128);
         let padded = steps.next_multiple_of(2);
         let plane = 128 * padded;
-        let mut planes = vec![0u8; m * DIGITS * plane];
+        let mut planes = vec![0u8; if digit_planes { m * DIGITS * plane } else { 0 }];
         let mut corr = vec![0i32; m * 4 * padded];
         for i in 0..m {
             let xq = &fx.xq[i * k..(i + 1) * k];
+            block_corrections(xq, &mut corr[i * 4 * padded..(i + 1) * 4 * padded]);
+            if !digit_planes {
+                continue;
+            }
             let pl = &mut planes[i * DIGITS * plane..(i + 1) * DIGITS * plane];
-            let cr = &mut corr[i * 4 * padded..(i + 1) * 4 * padded];
-            block_corrections(xq, cr);
             // Block b (32 weights) of step s = b / 4, slot jb = b % 4: weights
             // 0..16 at plane offset 128s + 16jb, weights 16..32 at + 64. Both
             // halves' weights 4l..4l + 4 fall in lane 4jb + l of the step.
@@ -567,26 +582,7 @@ impl FixedI4 {
                 }
             }
         }
-        Some(FixedI4 { x: fx, steps, planes, corr })
-    }
-
-    /// Packs `x[m, k]` (`k % 32 == 0`) for the AVX2 kernel
-    /// (`x86_64_avx2::gemv_fixed_i4`): the word planes of
-    /// [`FixedX::pack_words`] in weight order, no digit planes, and the
-    /// same block corrections (padded to a multiple of 8 blocks); `None` as
-    /// [`FixedX::pack`].
-    pub(crate) fn pack_words(x: &[f32], m: usize, k: usize) -> Option<Self> {
-        if !k.is_multiple_of(32) {
-            return None;
-        }
-        let fx = FixedX::pack_words(x, m, k)?;
-        let steps = k.div_ceil(128);
-        let padded = steps.next_multiple_of(2);
-        let mut corr = vec![0i32; m * 4 * padded];
-        for i in 0..m {
-            block_corrections(&fx.xq[i * k..(i + 1) * k], &mut corr[i * 4 * padded..(i + 1) * 4 * padded]);
-        }
-        Some(FixedI4 { x: fx, steps, planes: Vec::new(), corr })
+        FixedI4 { x: fx, steps, planes, corr }
     }
 
     /// The fixed-point rows (scales, `x_q`).

@@ -493,6 +493,22 @@ pub(crate) fn check_rows(k: usize, w: Rows<'_>, n: usize) {
     assert!(ok, "quant kernel: weights do not hold {n} rows of k = {k}");
 }
 
+/// The shape checks of the fixed-point GEMVs: `out` has the `xp_m` rows of
+/// `xp`, all of one length `n` (returned), and `w` holds `n` rows of `k`
+/// (`check_rows`).
+///
+/// # Panics
+/// If any of these does not hold.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn check_fixed_shapes(out: &[&mut [f32]], xp_m: usize, k: usize, w: Rows<'_>) -> usize {
+    let m = out.len();
+    assert_eq!(m, xp_m, "gemv_fixed: {m} output rows for {xp_m} activation rows");
+    let n = out.first().map_or(0, |o| o.len());
+    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
+    check_rows(k, w, n);
+    n
+}
+
 /// Every kernel this host can run, scalar first.
 pub fn available_kernels() -> Vec<KernelKind> {
     let mut v: Vec<KernelKind> = KernelKind::PREFERENCE.into_iter().filter(|&k| Kernel::new(k).is_some()).collect();

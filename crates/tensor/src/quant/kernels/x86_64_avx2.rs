@@ -722,13 +722,10 @@ unsafe fn pad16(p: *const i8, len: usize) -> [i8; 16] {
 pub(super) fn gemv_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
     let Rows::I8(q, s) = w else { panic!("gemv_fixed: per-channel int8 weights only") };
     let (m, k) = (out.len(), xp.k());
-    assert_eq!(m, xp.m(), "gemv_fixed: {m} output rows for {} activation rows", xp.m());
+    let n = super::check_fixed_shapes(out, xp.m(), k, w);
     if m == 0 {
         return;
     }
-    let n = out[0].len();
-    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
-    super::check_rows(k, w, n);
     for (i, o) in out.iter_mut().enumerate() {
         let (lo, hi) = xp.words(i);
         assert!(lo.len() >= k.next_multiple_of(16) && hi.len() == lo.len(), "gemv_fixed: word planes");
@@ -922,11 +919,8 @@ unsafe fn dot_rows_i4g_words<const RB: usize>(
 /// number of rows than `out`, or as [`gemv`].
 pub(super) fn gemv_fixed_i4(_isa: Avx2Isa, xp: &FixedI4, w: Rows<'_>, out: &mut [&mut [f32]]) {
     let Rows::I4G(q, s, 32) = w else { panic!("gemv_fixed_i4: int4 with group 32 only") };
-    let (m, k) = (out.len(), xp.x().k());
-    assert_eq!(m, xp.x().m(), "gemv_fixed_i4: {m} output rows for {} activation rows", xp.x().m());
-    let n = out.first().map_or(0, |o| o.len());
-    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed_i4: output rows differ in length");
-    super::check_rows(k, w, n);
+    let k = xp.x().k();
+    super::check_fixed_shapes(out, xp.x().m(), k, w);
     let nb = k / 32;
     for (i, o) in out.iter_mut().enumerate() {
         let ((lo, hi), corr) = (xp.x().words(i), xp.corr(i));

@@ -955,13 +955,10 @@ pub(super) fn gemv_fixed(isa: Avx512Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&m
     assert!(isa.vnni, "gemv_fixed: the CPU has no AVX-512 VNNI");
     let Rows::I8(q, s) = w else { panic!("gemv_fixed: per-channel int8 weights only") };
     let (m, k) = (out.len(), xp.k());
-    assert_eq!(m, xp.m(), "gemv_fixed: {m} output rows for {} activation rows", xp.m());
+    super::check_fixed_shapes(out, xp.m(), k, w);
     if m == 0 {
         return;
     }
-    let n = out[0].len();
-    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed: output rows differ in length");
-    super::check_rows(k, w, n);
     if let Some(TileDigits::Dense(b)) = xp.tile_digits() {
         assert!(k.is_multiple_of(64) && b.len() == (3 * m).div_ceil(16) * 4 * k, "gemv_fixed: dense digit layout");
         // SAFETY: `check_rows` passed for n rows, the layout asserted, `isa.vnni` holds.
@@ -1533,11 +1530,8 @@ unsafe fn pair_i4g<const MASKED: bool>(
 pub(super) fn gemv_fixed_i4(isa: Avx512Isa, xp: &FixedI4, w: Rows<'_>, out: &mut [&mut [f32]]) {
     assert!(isa.vnni, "gemv_fixed_i4: the CPU has no AVX-512 VNNI");
     let Rows::I4G(q, s, 32) = w else { panic!("gemv_fixed_i4: int4 with group 32 only") };
-    let (m, k) = (out.len(), xp.x().k());
-    assert_eq!(m, xp.x().m(), "gemv_fixed_i4: {m} output rows for {} activation rows", xp.x().m());
-    let n = out.first().map_or(0, |o| o.len());
-    assert!(out.iter().all(|o| o.len() == n), "gemv_fixed_i4: output rows differ in length");
-    super::check_rows(k, w, n);
+    let k = xp.x().k();
+    super::check_fixed_shapes(out, xp.x().m(), k, w);
     let (row, scales) = (|r: usize| q[r * k / 2..].as_ptr(), |r: usize| s[r * (k / 32)..].as_ptr());
     for (i, o) in out.iter_mut().enumerate() {
         let (planes, corr) = (xp.planes(i), xp.corr(i));
