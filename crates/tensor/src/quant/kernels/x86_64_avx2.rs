@@ -2,10 +2,15 @@
 //!
 //! Same structure as the AVX-512 file: weights widened to f32 in registers,
 //! four rows per activation load, the same per-row operations for `R = 4`
-//! and `R = 1`; for int4, up to five activation rows (beams) share each
-//! unpacked weight vector, again with each row's operations unchanged.
+//! and `R = 1`; for int4 and int8, up to five activation rows (beams) share
+//! each unpacked weight vector, again with each row's operations unchanged.
 //! Tails (`k % 8`) go through a zero-padded stack buffer, as AVX2 has no
 //! byte-granular masked loads.
+//!
+//! One activation row of per-channel int8 or int4-g32 (decode) runs on the
+//! 24-bit fixed point of `fixed.rs` instead, as two 12-bit words per value
+//! multiplied by `vpmaddwd` ([`gemv_fixed`], [`gemv_fixed_i4`]): exact
+//! integer sums, so the twins' bits.
 //!
 //! Every function with `#[target_feature]` is reached only through
 //! [`Avx2Isa`], whose constructor checks those features.
