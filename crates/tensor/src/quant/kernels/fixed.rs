@@ -734,6 +734,12 @@ mod tests {
         }
     }
 
+    /// The host's kernels whose path `name` (decode or prefill) runs in
+    /// fixed point (`fx24`).
+    fn fixed_kernels(name: impl Fn(&Kernel) -> &'static str) -> Vec<Kernel> {
+        available_kernels().into_iter().filter_map(Kernel::new).filter(|k| name(k).contains("fx24")).collect()
+    }
+
     /// The most activation rows `kernel` runs in fixed point for rows of
     /// `k`, and the fewest it runs on digit tiles (none: above the most).
     fn fixed_rows(kernel: &Kernel, k: usize) -> (usize, usize) {
@@ -805,11 +811,7 @@ mod tests {
     #[test]
     fn fixed_point_sums_do_not_overflow_at_max_k() {
         let scheme = QuantScheme::Int8 { group: 0 };
-        let kernels: Vec<Kernel> = available_kernels()
-            .into_iter()
-            .filter_map(Kernel::new)
-            .filter(|k| k.decode_name(scheme).contains("fx24"))
-            .collect();
+        let kernels = fixed_kernels(|k| k.decode_name(scheme));
         let (n, k) = (5, MAX_K);
         let mut w = vec![1.0f32; n * k];
         w[k..2 * k].fill(-1.0); // row 1 all −127; row 4 mixed
@@ -842,11 +844,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn prefill_tiles_bit_identical_to_twin() {
         let scheme = QuantScheme::Int8 { group: 0 };
-        let kernels: Vec<Kernel> = available_kernels()
-            .into_iter()
-            .filter_map(Kernel::new)
-            .filter(|k| k.name(scheme).contains("fx24"))
-            .collect();
+        let kernels = fixed_kernels(|k| k.name(scheme));
         let mut rng = Rng(0x9ef1_1100);
         let mut cases = 0;
         for k in [64usize, 128, 576, 1088, 2560] {

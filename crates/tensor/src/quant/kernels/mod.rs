@@ -274,8 +274,9 @@ impl Kernel {
     /// `k` finite values: `None` on the f32 GEMV ([`Kernel::gemv`]), else in
     /// fixed point, `Some(true)` with the digits laid out as tiles
     /// ([`fixed::TileDigits`]: AMX-INT8 for 2..=8 rows, VNNI's fused digits
-    /// for 3..=5). With AVX2 only, per-channel int8 for up to
-    /// [`fixed::MAX_M_AVX2`] rows (`Some(false)`: 12-bit word planes).
+    /// for 3..=5). With AVX2 only, `Some(false)` (12-bit word planes) for up
+    /// to [`fixed::MAX_M_AVX2`] rows of per-channel int8 and
+    /// [`fixed::MAX_M_I4`] of int4-g32.
     fn fixed_plan(&self, scheme: QuantScheme, m: usize, k: usize) -> Option<bool> {
         #[cfg(target_arch = "x86_64")]
         if let Inner::Avx2(_) = self.inner {

@@ -51,14 +51,14 @@ trait Load8 {
     unsafe fn load(p: *const Self::Elem) -> __m256;
 }
 
-/// Copies `len < 8` elements into a zero-padded buffer.
+/// Copies `len < N` elements into a zero-padded buffer of `N`.
 ///
 /// # Safety
 /// `p..p+len` readable.
 #[inline]
-unsafe fn pad8<T: Copy + Default>(p: *const T, len: usize) -> [T; 8] {
-    let mut buf = [T::default(); 8];
-    // SAFETY: the caller guarantees `len` readable elements; len < 8.
+unsafe fn pad<T: Copy + Default, const N: usize>(p: *const T, len: usize) -> [T; N] {
+    let mut buf = [T::default(); N];
+    // SAFETY: the caller guarantees `len` readable elements; len < N.
     unsafe { core::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), len) };
     buf
 }
@@ -200,7 +200,7 @@ unsafe fn dot_rows<L: Load8, const RR: usize, const MX: usize>(
     let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
     let mut j = 0;
     // SAFETY (all loads below): `j + 16 <= k`, `j + 8 <= k`, or the tail of
-    // `k - j < 8` elements copied through `pad8`.
+    // `k - j < 8` elements copied through `pad`.
     while j + 16 <= k {
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
         unsafe { step16::<L, RR, MX>(x, k, w, j, &mut a0, &mut a1) };
@@ -221,12 +221,12 @@ unsafe fn dot_rows<L: Load8, const RR: usize, const MX: usize>(
         let len = k - j;
         for r in 0..RR {
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-            let wb = unsafe { pad8(w.add(r * k + j), len) };
+            let wb = unsafe { pad::<_, 8>(w.add(r * k + j), len) };
             // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
             let wt = unsafe { L::load(wb.as_ptr()) };
             for i in 0..MX {
                 // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-                let xb = unsafe { pad8(x[i].add(j), len) };
+                let xb = unsafe { pad::<_, 8>(x[i].add(j), len) };
                 // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
                 a1[i][r] = _mm256_fmadd_ps(wt, unsafe { _mm256_loadu_ps(xb.as_ptr()) }, a1[i][r]);
             }
@@ -503,7 +503,7 @@ unsafe fn dequant_run<L: Load8>(w: *const L::Elem, len: usize, scale: Option<__m
     }
     if j < len {
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        let wb = unsafe { pad8(w.add(j), len - j) };
+        let wb = unsafe { pad::<_, 8>(w.add(j), len - j) };
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
         let v = mul(unsafe { L::load(wb.as_ptr()) });
         let mut out = [0.0f32; 8];
@@ -609,7 +609,7 @@ const FX_CHUNK: usize = 32768;
 // 15.7–16.1, two rows ahead (kept) 14.9–15.0 / 16.0–16.2 / 16.3, four
 // 15.1–15.2 / 16.2–16.6 / 15.8–16.3.
 
-/// Rows ahead that [`dot_rows_i4g_words`] prefetches.
+/// Rows ahead that [`dot_row_i4g_words`] prefetches.
 const I4_PF_ROWS: usize = 2;
 
 /// Adds the 8 i32 lanes of `v` as i64.
@@ -661,7 +661,7 @@ unsafe fn dot_rows_words<const RB: usize>(lo: *const i16, hi: *const i16, k: usi
             let len = c1 - j;
             let wv = core::array::from_fn(|r| {
                 // SAFETY: weights j..k of row r (len < 16 of them).
-                let buf = unsafe { pad16(w.add(r * k + j), len) };
+                let buf = unsafe { pad::<_, 16>(w.add(r * k + j), len) };
                 // SAFETY: 16 bytes of a stack buffer.
                 _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
             });
@@ -696,18 +696,6 @@ unsafe fn words_step<const RB: usize>(
         al[r] = _mm256_add_epi32(al[r], _mm256_madd_epi16(wv[r], l));
         ah[r] = _mm256_add_epi32(ah[r], _mm256_madd_epi16(wv[r], h));
     }
-}
-
-/// Copies `len < 16` bytes into a zero-padded buffer.
-///
-/// # Safety
-/// `p..p+len` readable.
-#[inline]
-unsafe fn pad16(p: *const i8, len: usize) -> [i8; 16] {
-    let mut buf = [0i8; 16];
-    // SAFETY: the caller guarantees `len` readable bytes; len < 16.
-    unsafe { core::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), len) };
-    buf
 }
 
 /// Per-channel int8 decode GEMV on fixed-point activations
@@ -792,124 +780,105 @@ unsafe fn i4_block_words(w: *const u8, lo: *const i16, hi: *const i16) -> __m256
     }
 }
 
-/// The block sums of blocks `b0..b0 + 8` of `RB` rows in two halves:
-/// per row, `[u0, u1]` with `u_h` holding, per 128-bit half, the sums of
-/// blocks `4h..4h + 4` over that half's lanes. Blocks from `b0 + nbi` on are
-/// zeros (`FULL`: all 8 exist).
+/// The block sums of blocks `b0..b0 + 8` of one row in two halves
+/// `[u0, u1]`: `u_h` holds, per 128-bit half, the sums of blocks
+/// `4h..4h + 4` over that half's lanes. Blocks from `b0 + nbi` on are zeros
+/// (`FULL`: all 8 exist).
 ///
 /// # Safety
-/// Blocks `b0..b0 + nbi` of each row (stride `k/2` bytes) readable, with
-/// their words; features present.
+/// Blocks `b0..b0 + nbi` of the row readable, with their words; features
+/// present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn block_quads<const RB: usize, const FULL: bool>(
+unsafe fn block_quads<const FULL: bool>(
     lo: *const i16,
     hi: *const i16,
-    k: usize,
     w: *const u8,
     b0: usize,
     nbi: usize,
-) -> [[__m256i; 2]; RB] {
-    // No closures: they would not inherit the target features.
-    let mut quads = [[_mm256_setzero_si256(); 2]; RB];
-    for (r, quad) in quads.iter_mut().enumerate() {
-        let mut c = [_mm256_setzero_si256(); 8];
-        for (bi, c) in c.iter_mut().enumerate() {
-            if FULL || bi < nbi {
-                let b = b0 + bi;
-                // SAFETY: block b of row r and its words (the contract).
-                *c = unsafe { i4_block_words(w.add(r * k / 2 + 16 * b), lo.add(32 * b), hi.add(32 * b)) };
-            }
+) -> [__m256i; 2] {
+    // No closures: they would not inherit the target features (as closures
+    // they ran at 8.6 against 14.9 Gweights/s).
+    let mut c = [_mm256_setzero_si256(); 8];
+    for (bi, c) in c.iter_mut().enumerate() {
+        if FULL || bi < nbi {
+            let b = b0 + bi;
+            // SAFETY: block b of the row and its words (the contract).
+            *c = unsafe { i4_block_words(w.add(16 * b), lo.add(32 * b), hi.add(32 * b)) };
         }
-        for (h, u) in quad.iter_mut().enumerate() {
-            let p0 = _mm256_hadd_epi32(c[4 * h], c[4 * h + 1]);
-            let p1 = _mm256_hadd_epi32(c[4 * h + 2], c[4 * h + 3]);
-            *u = _mm256_hadd_epi32(p0, p1);
-        }
+    }
+    let mut quads = [_mm256_setzero_si256(); 2];
+    for (h, u) in quads.iter_mut().enumerate() {
+        let p0 = _mm256_hadd_epi32(c[4 * h], c[4 * h + 1]);
+        let p1 = _mm256_hadd_epi32(c[4 * h + 2], c[4 * h + 3]);
+        *u = _mm256_hadd_epi32(p0, p1);
     }
     quads
 }
 
-/// `RB` weight rows of [`gemv_fixed_i4`] (stride `k/2` bytes, scales
-/// stride `k/32`): per row, the eight f64 partial sums `acc[b % 8] =
-/// fma(D_b, s_b, acc[b % 8])` of the twin `fixed::gemv_i4g`, eight blocks
-/// at a time: their exact block sums `D_b = Σ u · x_q − corr_b` in one
-/// vector, to f64, and two `vfmadd` with the 8 scales.
+/// One weight row of [`gemv_fixed_i4`] (`k/2` bytes at `w`, `k/32` scales
+/// at `s`): the eight f64 partial sums `acc[b % 8] = fma(D_b, s_b,
+/// acc[b % 8])` of the twin `fixed::gemv_i4g`, eight blocks at a time:
+/// their exact block sums `D_b = Σ u · x_q − corr_b` in one vector, to f64,
+/// and two `vfmadd` with the 8 scales.
 ///
-/// [`gemv_fixed_i4`] runs one row at a time: two rows sharing the word loads spilled the block sums and ran at 70 %
-/// of the speed (Zen 2, one thread, weights in L2, a temporary harness:
-/// 10.4 against 14.9 Gweights/s).
+/// One row at a time: two rows sharing the word loads spilled the block
+/// sums and ran at 70 % of the speed (Zen 2, one thread, weights in L2, a
+/// temporary harness: 10.4 against 14.9 Gweights/s).
 ///
 /// # Safety
-/// Rows `w..w + RB·k/2` and scales `s..s + RB·k/32` readable; the word
-/// planes `lo`, `hi` hold `k` words each; `corr` holds `k/32` rounded up to
-/// 8 values; `k % 32 == 0`; features present.
+/// The row and its scales readable; the word planes `lo`, `hi` hold `k`
+/// words each; `corr` holds `k/32` rounded up to 8 values; `k % 32 == 0`;
+/// features present.
 #[target_feature(enable = "avx2,fma,f16c")]
-unsafe fn dot_rows_i4g_words<const RB: usize>(
+unsafe fn dot_row_i4g_words(
     lo: *const i16,
     hi: *const i16,
     corr: *const i32,
     k: usize,
     w: *const u8,
     s: *const u16,
-) -> [[f64; 8]; RB] {
+) -> [f64; 8] {
     let nb = k / 32;
-    let mut a0 = [_mm256_setzero_pd(); RB];
-    let mut a1 = [_mm256_setzero_pd(); RB];
+    let (mut a0, mut a1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
     let mut b0 = 0;
     while b0 < nb {
         let nbi = (nb - b0).min(8);
         // The same 256 weights two rows ahead into L2 (a hint only, as in
         // `dot_rows_words`).
-        for r in 0..RB {
-            for line in [0, 64] {
-                let p = w.wrapping_add((I4_PF_ROWS + r) * k / 2 + 16 * b0 + line);
-                _mm_prefetch::<_MM_HINT_T1>(p.cast());
-            }
+        for line in [0, 64] {
+            _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(I4_PF_ROWS * k / 2 + 16 * b0 + line).cast());
         }
-        // SAFETY: blocks b0..b0 + nbi of every row and their words (the contract).
-        let quads = unsafe {
-            if nbi == 8 {
-                block_quads::<RB, true>(lo, hi, k, w, b0, 8)
-            } else {
-                block_quads::<RB, false>(lo, hi, k, w, b0, nbi)
-            }
+        // SAFETY: blocks b0..b0 + nbi of the row and their words (the contract).
+        let [u0, u1] = unsafe {
+            if nbi == 8 { block_quads::<true>(lo, hi, w, b0, 8) } else { block_quads::<false>(lo, hi, w, b0, nbi) }
         };
+        let sum =
+            _mm256_add_epi32(_mm256_permute2x128_si256::<0x20>(u0, u1), _mm256_permute2x128_si256::<0x31>(u0, u1));
         // SAFETY: corr holds nb rounded up to 8 values.
-        let cv = unsafe { _mm256_loadu_si256(corr.add(b0).cast()) };
-        for r in 0..RB {
-            let [u0, u1] = quads[r];
-            let sum =
-                _mm256_add_epi32(_mm256_permute2x128_si256::<0x20>(u0, u1), _mm256_permute2x128_si256::<0x31>(u0, u1));
-            let d = _mm256_sub_epi32(sum, cv);
-            let sr = s.wrapping_add(r * nb + b0);
-            let sv = if nbi == 8 {
-                // SAFETY: scales b0..b0 + 8 <= nb of row r.
-                unsafe { _mm_loadu_si128(sr.cast()) }
-            } else {
-                let mut buf = [0u16; 8];
-                // SAFETY: scales b0..nb of row r; missing blocks get scale 0 and D 0 (corr is 0 past nb).
-                unsafe { core::ptr::copy_nonoverlapping(sr, buf.as_mut_ptr(), nbi) };
-                // SAFETY: 16 bytes of a stack buffer.
-                unsafe { _mm_loadu_si128(buf.as_ptr().cast()) }
-            };
-            let sf = _mm256_cvtph_ps(sv);
-            let (s0, s1) =
-                (_mm256_cvtps_pd(_mm256_castps256_ps128(sf)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(sf)));
-            let (d0, d1) =
-                (_mm256_cvtepi32_pd(_mm256_castsi256_si128(d)), _mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(d)));
-            a0[r] = _mm256_fmadd_pd(d0, s0, a0[r]);
-            a1[r] = _mm256_fmadd_pd(d1, s1, a1[r]);
-        }
+        let d = _mm256_sub_epi32(sum, unsafe { _mm256_loadu_si256(corr.add(b0).cast()) });
+        let sv = if nbi == 8 {
+            // SAFETY: scales b0..b0 + 8 <= nb.
+            unsafe { _mm_loadu_si128(s.add(b0).cast()) }
+        } else {
+            // SAFETY: scales b0..nb; missing blocks get scale 0 and D 0 (corr is 0 past nb).
+            let buf = unsafe { pad::<u16, 8>(s.add(b0), nbi) };
+            // SAFETY: 16 bytes of a stack buffer.
+            unsafe { _mm_loadu_si128(buf.as_ptr().cast()) }
+        };
+        let sf = _mm256_cvtph_ps(sv);
+        let (s0, s1) = (_mm256_cvtps_pd(_mm256_castps256_ps128(sf)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(sf)));
+        let (d0, d1) =
+            (_mm256_cvtepi32_pd(_mm256_castsi256_si128(d)), _mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(d)));
+        a0 = _mm256_fmadd_pd(d0, s0, a0);
+        a1 = _mm256_fmadd_pd(d1, s1, a1);
         b0 += 8;
     }
-    let mut acc = [[0.0f64; 8]; RB];
-    for r in 0..RB {
-        // SAFETY: `acc[r]` has room for 8 f64.
-        unsafe {
-            _mm256_storeu_pd(acc[r].as_mut_ptr(), a0[r]);
-            _mm256_storeu_pd(acc[r].as_mut_ptr().add(4), a1[r]);
-        }
+    let mut acc = [0.0f64; 8];
+    // SAFETY: `acc` has room for 8 f64.
+    unsafe {
+        _mm256_storeu_pd(acc.as_mut_ptr(), a0);
+        _mm256_storeu_pd(acc.as_mut_ptr().add(4), a1);
     }
     acc
 }
@@ -934,7 +903,7 @@ pub(super) fn gemv_fixed_i4(_isa: Avx2Isa, xp: &FixedI4, w: Rows<'_>, out: &mut 
             let (row, sc) = (q[r * k / 2..].as_ptr(), s[r * nb..].as_ptr());
             // SAFETY: `check_rows` passed, so row r < n has its k/2 bytes and
             // k/32 scales; the planes and corrections were asserted.
-            let [acc] = unsafe { dot_rows_i4g_words::<1>(lo.as_ptr(), hi.as_ptr(), corr.as_ptr(), k, row, sc) };
+            let acc = unsafe { dot_row_i4g_words(lo.as_ptr(), hi.as_ptr(), corr.as_ptr(), k, row, sc) };
             *v = xp.finish(i, acc);
         }
     }
