@@ -13,7 +13,7 @@ pub const SCALES_SUFFIX: &str = "_scales";
 /// How a weight matrix is stored.
 #[derive(Clone, Debug)]
 pub enum Weight {
-    /// Plain f32 `[n, k]`, multiplied through faer.
+    /// Plain f32 `[n, k]`, multiplied by [`matmul::linear`].
     F32(Buffer),
     /// A packed [`QuantScheme`] (f16, bf16, int8, int4), multiplied by the
     /// dispatched `quant` kernels; zero-copy from the mapped file.
@@ -137,14 +137,25 @@ impl Linear {
 
     /// `ys[j][m, n_j] = x · W_jᵀ + b_j` for layers that read the same `x`
     /// (q, k and v): packed weights go through [`quant::matmul_q_shared`]
-    /// (one pass for decode), f32 ones one by one. The same outputs as
+    /// (one pass for decode), f32 ones too where [`matmul::linear`] would
+    /// run them on the quant kernels, else one by one. The same outputs as
     /// [`Linear::forward_into`] on each.
     ///
     /// # Panics
     /// If `layers` and `ys` differ in length, or as [`Linear::forward_into`].
     pub fn forward_shared(layers: &[&Linear], x: &[f32], m: usize, ys: &mut [&mut [f32]]) {
         assert_eq!(layers.len(), ys.len(), "forward_shared: {} layers, {} outputs", layers.len(), ys.len());
-        let views: Option<Vec<QMatrix<'_>>> = layers.iter().map(|l| l.weight.view(l.n_out, l.n_in)).collect();
+        // f32 weights share the pass where `linear` would run them on the
+        // quant kernels anyway (the same bits).
+        let views: Option<Vec<QMatrix<'_>>> = layers
+            .iter()
+            .map(|l| match &l.weight {
+                Weight::F32(w) if matmul::linear_on_quant_kernel(m, l.n_in) => {
+                    Some(QMatrix::from_f32(w.as_slice(), l.n_out, l.n_in))
+                }
+                w => w.view(l.n_out, l.n_in),
+            })
+            .collect();
         let Some(views) = views else {
             for (l, y) in layers.iter().zip(ys.iter_mut()) {
                 l.forward_into(x, m, y);

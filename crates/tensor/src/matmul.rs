@@ -3,6 +3,10 @@
 //! This file is the only place that talks to faer, so faer's API churn
 //! (0.20 → 0.21 swapped alpha/beta) touches nothing else.
 //!
+//! On hosts whose quant kernel has a small-m GEMM (AVX2 without AVX-512),
+//! products of 9 to 512 rows of up to 4096 go there instead
+//! ([`linear_on_quant_kernel`]).
+//!
 //! Determinism: the output columns are cut into blocks of [`COL_BLOCK`]
 //! (a constant, not a function of the thread count); each block is one
 //! sequential faer product. Rayon only decides which thread runs a block, so
@@ -42,6 +46,10 @@ pub fn linear(x: &[f32], m: usize, k: usize, w: &[f32], bias: Option<&[f32]>, n:
         }
         return;
     }
+    if linear_on_quant_kernel(m, k) {
+        let w = crate::quant::QMatrix::from_f32(&w[..n * k], n, k);
+        return crate::quant::matmul_q(&x[..m * k], &w, bias.map(|b| &b[..n]), y, m);
+    }
     let x = MatRef::from_row_major_slice(&x[..m * k], m, k);
     // Cut y into column blocks: disjoint mutable views, one task each.
     let mut blocks = Vec::with_capacity(n.div_ceil(COL_BLOCK));
@@ -71,6 +79,16 @@ pub fn linear(x: &[f32], m: usize, k: usize, w: &[f32], bias: Option<&[f32]>, n:
     } else {
         blocks.into_par_iter().for_each(run);
     }
+}
+
+/// Whether [`linear`] hands `m` rows of `k` to the quant kernels' small-m
+/// GEMM (hosts with AVX2 but not AVX-512: the Q-former's 32 queries and 100
+/// frames, prompts; see `quant::kernels::x86_64_avx2::gemm`) instead of faer. Then
+/// [`crate::quant::matmul_q`] on [`crate::quant::QMatrix::from_f32`] gives
+/// the same bits, and several products on one `x` can share one pass
+/// ([`crate::quant::matmul_q_shared`]).
+pub fn linear_on_quant_kernel(m: usize, k: usize) -> bool {
+    crate::quant::selected_kernel().is_ok_and(|kernel| kernel.small_gemm(m, k))
 }
 
 /// Reference twin of [`linear`]: the textbook triple loop, accumulating in f64.

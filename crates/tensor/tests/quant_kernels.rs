@@ -186,7 +186,10 @@ fn every_kernel_matches_scalar_twin() {
                             cases += 1;
                             continue;
                         }
-                        if m > GEMV_MAX_M {
+                        // Prefill is dequant + faer on every kernel but AVX2, which runs
+                        // its own small-m GEMM (checked bit for bit against its twin in
+                        // `kernels/mod.rs`) and is held to the GEMV's tolerance below.
+                        if m > GEMV_MAX_M && kind != KernelKind::Avx2 {
                             let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
                             assert!(same, "{name} {scheme} m={m} n={n} k={k}: prefill not bit-identical");
                             continue;

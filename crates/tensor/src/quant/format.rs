@@ -276,6 +276,25 @@ pub(crate) enum Rows<'s> {
     I4G(&'s [u8], &'s [u16], usize),
 }
 
+impl<'s> Rows<'s> {
+    /// Rows `r0..r1` of these rows of length `k`.
+    ///
+    /// # Panics
+    /// If the slices do not hold rows `r0..r1`.
+    pub(crate) fn sub(self, k: usize, r0: usize, r1: usize) -> Rows<'s> {
+        let ng = |g: usize| k.checked_div(g).unwrap_or(0);
+        match self {
+            Rows::F32(d) => Rows::F32(&d[r0 * k..r1 * k]),
+            Rows::F16(d) => Rows::F16(&d[r0 * k..r1 * k]),
+            Rows::BF16(d) => Rows::BF16(&d[r0 * k..r1 * k]),
+            Rows::I8(q, s) => Rows::I8(&q[r0 * k..r1 * k], &s[r0..r1]),
+            Rows::I8G(q, s, g) => Rows::I8G(&q[r0 * k..r1 * k], &s[r0 * ng(g)..r1 * ng(g)], g),
+            Rows::I4(q, s) => Rows::I4(&q[r0 * k / 2..r1 * k / 2], &s[r0..r1]),
+            Rows::I4G(q, s, g) => Rows::I4G(&q[r0 * k / 2..r1 * k / 2], &s[r0 * ng(g)..r1 * ng(g)], g),
+        }
+    }
+}
+
 /// A packed weight matrix `W[n, k]`, borrowing its bytes (typically from an
 /// mmapped safetensors file) when it can.
 ///
@@ -484,24 +503,17 @@ impl<'a> QMatrix<'a> {
 
     /// Rows `r0..r1` as typed slices for the kernels.
     pub(crate) fn rows(&self, r0: usize, r1: usize) -> Rows<'_> {
-        let k = self.k;
-        let groups = |g: usize| k.checked_div(g).unwrap_or(0);
-        match (&self.data, &self.scales, self.scheme) {
-            (Data::F32(d), _, _) => Rows::F32(&d[r0 * k..r1 * k]),
-            (Data::F16(d), _, _) => Rows::F16(&d[r0 * k..r1 * k]),
-            (Data::BF16(d), _, _) => Rows::BF16(&d[r0 * k..r1 * k]),
-            (Data::I8(d), Scales::PerRow(s), _) => Rows::I8(&d[r0 * k..r1 * k], &s[r0..r1]),
-            (Data::I8(d), Scales::Group(s), QuantScheme::Int8 { group }) => {
-                let ng = groups(group);
-                Rows::I8G(&d[r0 * k..r1 * k], &s[r0 * ng..r1 * ng], group)
-            }
-            (Data::I4(d), Scales::PerRow(s), _) => Rows::I4(&d[r0 * k / 2..r1 * k / 2], &s[r0..r1]),
-            (Data::I4(d), Scales::Group(s), QuantScheme::Int4 { group }) => {
-                let ng = groups(group);
-                Rows::I4G(&d[r0 * k / 2..r1 * k / 2], &s[r0 * ng..r1 * ng], group)
-            }
+        let all = match (&self.data, &self.scales, self.scheme) {
+            (Data::F32(d), _, _) => Rows::F32(d),
+            (Data::F16(d), _, _) => Rows::F16(d),
+            (Data::BF16(d), _, _) => Rows::BF16(d),
+            (Data::I8(d), Scales::PerRow(s), _) => Rows::I8(d, s),
+            (Data::I8(d), Scales::Group(s), QuantScheme::Int8 { group }) => Rows::I8G(d, s, group),
+            (Data::I4(d), Scales::PerRow(s), _) => Rows::I4(d, s),
+            (Data::I4(d), Scales::Group(s), QuantScheme::Int4 { group }) => Rows::I4G(d, s, group),
             _ => unreachable!("QMatrix: data and scales disagree with the scheme"),
-        }
+        };
+        all.sub(self.k, r0, r1)
     }
 
     /// Dequantizes row `r` into `dst[..k]` (the scalar reference).

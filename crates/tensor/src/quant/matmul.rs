@@ -13,6 +13,13 @@
 //!   ([`gemv_dense_products`]): the decode GEMV's exact integers, so each
 //!   row is bit-identical to that row decoded alone. Q-former layers (32
 //!   queries, 100 frames) and prompts up to 512 tokens.
+//! * **Prompts on AVX2 without AVX-512** (9 to 512 rows of `k <= 4096`,
+//!   every scheme): `x` packed once per call as 16-row panels, every task
+//!   running [`SMALL_GEMM_PANEL`] output channels as tiles of 6 weight rows
+//!   broadcast against the panels ([`small_gemm_products`],
+//!   `kernels/x86_64_avx2.rs`): no weight is transposed or packed, and f32
+//!   weights are read in place. The Q-former's products, and OPT prompts
+//!   but for `fc2` (`k = 10240`).
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -37,7 +44,7 @@ use rayon::prelude::*;
 use std::cell::RefCell;
 
 use super::format::{QMatrix, QuantScheme, Rows};
-use super::kernels::{Kernel, selected_kernel};
+use super::kernels::{Kernel, PanelX, selected_kernel};
 
 /// Largest `m` that goes through the GEMV kernel rather than dequant + GEMM.
 pub const GEMV_MAX_M: usize = 8;
@@ -99,6 +106,9 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     {
         return;
     }
+    if kernel.small_gemm(m, k) {
+        return small_gemm_products(kernel, x, m, &mut [QProduct { w, bias, out }]);
+    }
     let xt = kernel.pack_tile_x(w.scheme(), x, m, k);
     let out_mat = MatMut::from_row_major_slice_mut(out, m, n);
     if let Some(xt) = xt {
@@ -145,8 +155,9 @@ pub struct QProduct<'a, 'w> {
 /// [`matmul_q`] for several matrices that multiply the same `x` (an
 /// attention block's q, k and v projections): with one kernel selection
 /// and, when every matrix has the same scheme, for decode (`m <=
-/// GEMV_MAX_M`) and for the dense fused digits of prompts on VNNI
-/// (`gemv_dense_products`), one packing of `x` and one parallel pass over all of
+/// GEMV_MAX_M`), for the dense fused digits of prompts on VNNI
+/// (`gemv_dense_products`) and for the small-m GEMM of AVX2
+/// (`small_gemm_products`), one packing of `x` and one parallel pass over all of
 /// their column blocks, so the two cores wait for each other once instead
 /// of once per matrix. Each block is the one [`matmul_q`] would run (its
 /// size depends on its own matrix only), so the outputs are bit for bit
@@ -171,12 +182,15 @@ pub fn matmul_q_shared_with(kernel: Kernel, x: &[f32], m: usize, products: &mut 
         assert_eq!(p.w.k(), k, "matmul_q_shared: matrices with k = {k} and {}", p.w.k());
     }
     let same = m > 0 && k > 0 && products.iter().all(|p| p.w.scheme() == scheme);
-    if same && (m <= GEMV_MAX_M || dense(kernel, scheme, m, k)) {
+    if same && (m <= GEMV_MAX_M || dense(kernel, scheme, m, k) || kernel.small_gemm(m, k)) {
         for p in products.iter() {
             check_shapes(x, p.w, p.bias, p.out, m);
         }
         if m <= GEMV_MAX_M {
             return gemv_products(kernel, x, m, k, products);
+        }
+        if kernel.small_gemm(m, k) {
+            return small_gemm_products(kernel, x, m, products);
         }
         if gemv_dense_products(kernel, x, m, k, products) {
             return;
@@ -202,7 +216,7 @@ fn check_shapes(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &[f32], m
 /// one parallel pass over the column blocks of all products.
 fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) {
     let xp = kernel.pack_gemv_x(products[0].w.scheme(), x, m, k);
-    let (specs, tasks) = product_tasks(products, m);
+    let (specs, tasks) = product_tasks(products, m, gemv_task_rows);
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
         let nr = block[0].len();
@@ -269,7 +283,7 @@ fn dense(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
 /// 10240 1.02 / 1.05 (n × k after m).
 fn gemv_dense_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) -> bool {
     let Some(xp) = kernel.pack_dense_x(products[0].w.scheme(), x, m, k) else { return false };
-    let (specs, tasks) = product_tasks(products, m);
+    let (specs, tasks) = product_tasks(products, m, gemv_task_rows);
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
         let nr = block[0].len();
@@ -279,6 +293,29 @@ fn gemv_dense_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: 
         }
     });
     true
+}
+
+/// Output channels per task of [`small_gemm_products`]: 16 tiles of 6 rows,
+/// so the Q-former's n = 768 and 3072 are whole tiles (8 tasks at 768); 64
+/// left a 4-row tile per task. 48, 64, 96 and 128 measured within the
+/// host's noise of each other.
+const SMALL_GEMM_PANEL: usize = 96;
+
+/// `out = x · Wᵀ + b` of every product (all with `x`'s `k > 0`, shapes
+/// checked) on the kernel's small-m GEMM ([`Kernel::gemm`]): one parallel
+/// pass over the column blocks of all products, [`SMALL_GEMM_PANEL`]
+/// channels each.
+fn small_gemm_products(kernel: Kernel, x: &[f32], m: usize, products: &mut [QProduct<'_, '_>]) {
+    let xp = PanelX::pack(&kernel, x, m, products[0].w.k());
+    let (specs, tasks) = product_tasks(products, m, |_, _| SMALL_GEMM_PANEL);
+    tasks.into_par_iter().for_each(|(j, r0, mut block)| {
+        let (w, bias) = specs[j];
+        let nr = block[0].len();
+        kernel.gemm(&xp, w.rows(r0, r0 + nr), &mut block);
+        for o_i in block {
+            add_bias(o_i, bias, r0);
+        }
+    });
 }
 
 /// A product's weights and bias.
@@ -292,6 +329,7 @@ type Task<'s> = (usize, usize, Vec<&'s mut [f32]>);
 fn product_tasks<'s, 'a, 'w>(
     products: &'s mut [QProduct<'a, 'w>],
     task_m: usize,
+    task_rows: impl Fn(&QMatrix<'_>, usize) -> usize,
 ) -> (Vec<Spec<'a, 'w>>, Vec<Task<'s>>) {
     let specs = products.iter().map(|p| (p.w, p.bias)).collect();
     let mut tasks = Vec::new();
@@ -300,7 +338,7 @@ fn product_tasks<'s, 'a, 'w>(
         if n == 0 {
             continue;
         }
-        let blocks = column_blocks(&mut *p.out, n, gemv_task_rows(p.w, task_m));
+        let blocks = column_blocks(&mut *p.out, n, task_rows(p.w, task_m));
         tasks.extend(blocks.into_iter().map(|(r0, block)| (j, r0, block)));
     }
     (specs, tasks)

@@ -23,6 +23,10 @@
 //!   only, one row of int8 or of int4-g32 runs on the same integers as
 //!   12-bit words (`vpmaddwd`, `x86_64-i8fx24-avx2`, `x86_64-i4fx24-avx2`),
 //!   so their decode is bit-identical across all of these kernels.
+//! * With AVX2 but not AVX-512, products of 9 to 512 rows (the Q-former,
+//!   prompts) run the kernel's own GEMM on activation panels
+//!   (`Kernel::small_gemm`, `PanelX`), bit-identical to the twin
+//!   `scalar::gemm_dot`; elsewhere they run dequant + faer (or tiles).
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
 //!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
 //!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
@@ -80,6 +84,51 @@ pub(crate) fn give_back<T: 'static>(buf: &'static SpareBuf<T>, v: Vec<T>) {
     });
 }
 
+/// Activations `x[m, k]` for [`Kernel::gemm`], packed once per call as
+/// panels of 16 rows, `[panel][p][16]` (rows past `m` zero), each panel
+/// 64-byte aligned.
+pub(crate) struct PanelX {
+    data: Vec<f32>,
+    /// Offset of the first panel in `data` (alignment).
+    off: usize,
+    pub(crate) m: usize,
+    pub(crate) k: usize,
+}
+
+thread_local! {
+    static PANEL_BUF: std::cell::RefCell<Vec<Vec<f32>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl PanelX {
+    /// Packs `x[m, k]` (row-major, at least `m · k` values): with `isa`'s
+    /// transposes where the kernel has them, else by [`scalar::pack_panels`]
+    /// (the same values).
+    pub(crate) fn pack(kernel: &Kernel, x: &[f32], m: usize, k: usize) -> Self {
+        assert!(x.len() >= m * k, "PanelX: x has {} values for {m} rows of {k}", x.len());
+        let len = m.div_ceil(16) * 16 * k;
+        let mut data = take_spare_len(&PANEL_BUF, len + 16, 0.0);
+        let off = data.as_ptr().align_offset(64).min(16);
+        let dst = &mut data[off..off + len];
+        match kernel.inner {
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx2(isa) => x86_64_avx2::pack_panels(isa, x, m, k, dst),
+            _ => scalar::pack_panels(x, m, k, dst),
+        }
+        PanelX { data, off, m, k }
+    }
+
+    /// Panel `q`: `16 · k` values, `[p][16]`.
+    pub(crate) fn panel(&self, q: usize) -> &[f32] {
+        &self.data[self.off + q * 16 * self.k..self.off + (q + 1) * 16 * self.k]
+    }
+}
+
+impl Drop for PanelX {
+    fn drop(&mut self) {
+        give_back(&PANEL_BUF, std::mem::take(&mut self.data));
+    }
+}
+
 pub(crate) mod fixed;
 pub(crate) mod scalar;
 #[cfg(target_arch = "x86_64")]
@@ -90,6 +139,27 @@ mod x86_64_amx_int8;
 mod x86_64_avx2;
 #[cfg(target_arch = "x86_64")]
 mod x86_64_avx512;
+
+/// Most activation rows [`Kernel::gemm`] runs (AVX2): the Q-former's 32
+/// queries and 100 frames, and prompts. Against dequant + faer, Zen 2, 2
+/// threads, G multiply-adds/s (n × k after m; a temporary harness, the two
+/// alternating):
+/// * f32, m = 32, weights from DRAM: 768 × 768 83 against 70, 3072 × 768
+///   81 / 64, 768 × 3072 78 / 51; m = 100, 768 × 1024: 75–81 / 67–72
+///   (one thread 40–42 / 36–37).
+/// * int8:
+///   * m = 64: 2560² 85 / 71, 10240 × 2560 87 / 72, 2560 × 10240 87 / 59;
+///   * m = 128: 91 / 81, 90 / 81, 87 / 73;
+///   * m = 300: 88 / 79, 90 / 84, and 60 / 78 at k = 10240 (hence
+///     [`SMALL_GEMM_MAX_K`]);
+///   * m = 512: 86 / 87, 90 / 84, 28 / 78.
+pub(crate) const SMALL_GEMM_MAX_M: usize = 512;
+
+/// Longest rows [`Kernel::gemm`] runs: a 16-row activation panel of
+/// `64 · k` bytes (256 KB) stays in the 512 KB L2 while every weight tile
+/// of a task streams past it. At `k = 10240` it does not, and dequant +
+/// faer is faster (see [`SMALL_GEMM_MAX_M`]).
+pub(crate) const SMALL_GEMM_MAX_K: usize = 4096;
 
 /// Environment variable that forces a kernel: `scalar`, `avx2`, `avx512` or `amx`.
 pub const KERNEL_ENV: &str = "AVBLIP_KERNEL";
@@ -426,6 +496,32 @@ impl Kernel {
         }
     }
 
+    /// Whether [`Kernel::gemm`] runs products of `m` rows of `k` (where the
+    /// decode GEMV does not, `m > GEMV_MAX_M`): with AVX2 but not AVX-512,
+    /// up to [`SMALL_GEMM_MAX_M`] rows of at most [`SMALL_GEMM_MAX_K`], any
+    /// scheme. A function of the shape only.
+    pub(crate) fn small_gemm(&self, m: usize, k: usize) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if let Inner::Avx2(_) = self.inner {
+            return (crate::quant::GEMV_MAX_M + 1..=SMALL_GEMM_MAX_M).contains(&m) && k <= SMALL_GEMM_MAX_K;
+        }
+        let _ = (m, k);
+        false
+    }
+
+    /// `out[i][r] = dot(x_i, W[r])` for the rows in `w` (no bias) and every
+    /// activation row packed in `xp`, where [`Kernel::small_gemm`] holds.
+    ///
+    /// # Panics
+    /// If this kernel has no such GEMM, or as [`Kernel::gemv`].
+    pub(crate) fn gemm(&self, xp: &PanelX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+        match self.inner {
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx2(isa) => x86_64_avx2::gemm(isa, xp, w, out),
+            _ => panic!("gemm: {} has no small-m GEMM", self.kind().name()),
+        }
+    }
+
     /// Dequantizes the rows in `w` into `dst` (`dst.len() / k` rows × `k`),
     /// bit-identical across kernels.
     pub(crate) fn dequant(&self, k: usize, w: Rows<'_>, dst: &mut [f32]) {
@@ -560,6 +656,62 @@ mod tests {
             let r = choose_kernel(Some(kind.name()));
             assert_eq!(r.is_ok(), available_kernels().contains(&kind), "{kind:?}");
         }
+    }
+
+    /// Every kernel with a small-m GEMM gives its twin's bits
+    /// (`scalar::gemm_dot` on the scalar dequantization): row tails of the
+    /// 16-row panels, every tile width, odd `k`, each scheme.
+    #[test]
+    fn small_gemm_is_bit_identical_to_twin() {
+        use crate::quant::format::QMatrix;
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut vec = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+                })
+                .collect()
+        };
+        let schemes =
+            [QuantScheme::F32, QuantScheme::F16, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }];
+        let kernels: Vec<Kernel> =
+            available_kernels().into_iter().filter_map(Kernel::new).filter(|k| k.small_gemm(9, 64)).collect();
+        let mut cases = 0;
+        for k in [1usize, 7, 8, 9, 64, 513, 1024, 1537] {
+            for scheme in schemes {
+                if scheme.validate(k).is_err() {
+                    continue;
+                }
+                for n in [1usize, 5, 6, 7, 13, 64] {
+                    let q = QMatrix::quantize(&vec(n * k), n, k, scheme).unwrap();
+                    let mut wf = vec![0.0; n * k];
+                    scalar::dequant(k, q.rows(0, n), &mut wf);
+                    for m in [1usize, 2, 15, 16, 17, 33] {
+                        let x = vec(m * k);
+                        let run = |f: &dyn Fn(&mut [&mut [f32]])| {
+                            let mut o = vec![f32::NAN; m * n];
+                            f(&mut o.chunks_mut(n).collect::<Vec<_>>());
+                            o
+                        };
+                        let want = run(&|o| scalar::gemm_dot(&x, k, &wf, o));
+                        let mut xs = vec![f32::NAN; m.div_ceil(16) * 16 * k];
+                        scalar::pack_panels(&x, m, k, &mut xs);
+                        for kernel in &kernels {
+                            let xp = PanelX::pack(kernel, &x, m, k);
+                            assert_eq!(xp.data[xp.off..xp.off + xs.len()], xs[..], "panels m={m} k={k}");
+                            let got = run(&|o| kernel.gemm(&xp, q.rows(0, n), o));
+                            let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(same, "{} {scheme} m={m} n={n} k={k}", kernel.name(scheme));
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+        eprintln!("{cases} small-GEMM cases");
     }
 
     #[test]

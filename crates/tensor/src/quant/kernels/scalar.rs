@@ -87,3 +87,29 @@ pub(crate) fn dequant(k: usize, w: Rows<'_>, dst: &mut [f32]) {
         }
     }
 }
+
+/// Twin of the small-m GEMM (`Kernel::gemm`, AVX2): `out[i][r] = Σ_p x_i[p]
+/// · w[r][p]`, summed over `p` in order by fused multiply-adds from zero.
+#[cfg(test)]
+pub(crate) fn gemm_dot(x: &[f32], k: usize, w: &[f32], out: &mut [&mut [f32]]) {
+    for (i, o) in out.iter_mut().enumerate() {
+        let xi = &x[i * k..(i + 1) * k];
+        for (r, v) in o.iter_mut().enumerate() {
+            *v = xi.iter().zip(&w[r * k..(r + 1) * k]).fold(0.0f32, |c, (&a, &b)| a.mul_add(b, c));
+        }
+    }
+}
+
+/// Packs `x[m, k]` as the small-m GEMM's panels (`PanelX`): panel `q`
+/// holds rows `16q..16q + 16` as `dst[q·16k + 16p + l] = x[16q + l][p]`,
+/// rows past `m` zero.
+pub(crate) fn pack_panels(x: &[f32], m: usize, k: usize, dst: &mut [f32]) {
+    for (q, panel) in dst.chunks_exact_mut(16 * k).take(m.div_ceil(16)).enumerate() {
+        for l in 0..16 {
+            let i = 16 * q + l;
+            for p in 0..k {
+                panel[16 * p + l] = if i < m { x[i * k + p] } else { 0.0 };
+            }
+        }
+    }
+}

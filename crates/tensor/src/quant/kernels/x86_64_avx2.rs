@@ -7,6 +7,10 @@
 //! Tails (`k % 8`) go through a zero-padded stack buffer, as AVX2 has no
 //! byte-granular masked loads.
 //!
+//! Prompts and the Q-former (9 to 512 activation rows) run a GEMM of their
+//! own ([`gemm`]): activations packed once as 16-row panels, weights
+//! broadcast from their rows, 6 × 16 outputs per tile.
+//!
 //! One activation row of per-channel int8 or int4-g32 (decode) runs on the
 //! 24-bit fixed point of `fixed.rs` instead, as two 12-bit words per value
 //! multiplied by `vpmaddwd` ([`gemv_fixed`], [`gemv_fixed_i4`]): exact
@@ -19,6 +23,7 @@
 
 use core::arch::x86_64::*;
 
+use super::PanelX;
 use super::fixed::{FixedI4, FixedX};
 use crate::quant::format::Rows;
 
@@ -573,6 +578,218 @@ pub(super) fn dequant(_isa: Avx2Isa, k: usize, w: Rows<'_>, dst: &mut [f32]) {
     super::check_rows(k, w, dst.len() / k);
     // SAFETY: `_isa` proves the target features; `check_rows` passed.
     unsafe { dequant_impl(k, w, dst) }
+}
+
+/// Weight rows per tile of [`gemm`]: 6 rows × 2 vectors of 8 activation
+/// rows = 12 accumulators (FMA latency 5 × 2 per cycle needs at least 10);
+/// with the 2 activation vectors and one broadcast weight, 15 of the 16
+/// `ymm` registers.
+const GW: usize = 6;
+
+/// The accumulators of one [`gemm`] tile: `[weight row][half]`, lane `l`
+/// of half `h` is activation row `8h + l` of the panel.
+type GemmAcc<const NW: usize> = [[__m256; 2]; NW];
+
+/// `Σ_p w_j[p] · x_i[p]` for `NW` weight rows and the 16 activation rows
+/// of one panel (`xt[p][16]`): each sum runs over `p` in order by fused
+/// multiply-adds, one lane per activation row, so every output depends only
+/// on its two rows.
+///
+/// # Safety
+/// `xt..+16k` and each `w[j]..+k` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn gemm_tile<const NW: usize>(xt: *const f32, w: [*const f32; NW], k: usize) -> GemmAcc<NW> {
+    let mut acc = [[_mm256_setzero_ps(); 2]; NW];
+    for p in 0..k {
+        // SAFETY: p < k: inside the panel and every weight row.
+        unsafe {
+            let (x0, x1) = (_mm256_loadu_ps(xt.add(16 * p)), _mm256_loadu_ps(xt.add(16 * p + 8)));
+            for j in 0..NW {
+                let b = _mm256_broadcast_ss(&*w[j].add(p));
+                acc[j][0] = _mm256_fmadd_ps(b, x0, acc[j][0]);
+                acc[j][1] = _mm256_fmadd_ps(b, x1, acc[j][1]);
+            }
+        }
+    }
+    acc
+}
+
+/// [`gemm_tile`] for weight rows `j0..j0 + NW` (the rows of `w`) and
+/// panel `q`, written to the output rows that exist.
+///
+/// # Safety
+/// Features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn gemm_tile_into<const NW: usize>(xp: &PanelX, q: usize, w: &[f32], j0: usize, out: &mut [&mut [f32]]) {
+    let k = xp.k;
+    let mut wp = [core::ptr::null(); NW];
+    for (j, p) in wp.iter_mut().enumerate() {
+        *p = w[j * k..(j + 1) * k].as_ptr();
+    }
+    // SAFETY: the panel holds 16k values (`PanelX::panel`), each weight
+    // row k; the caller's features.
+    let acc = unsafe { gemm_tile::<NW>(xp.panel(q).as_ptr(), wp, k) };
+    let rows = (xp.m - 16 * q).min(16);
+    for (j, a) in acc.iter().enumerate() {
+        let mut v = [0.0f32; 16];
+        // SAFETY: 16 writable floats.
+        unsafe {
+            _mm256_storeu_ps(v.as_mut_ptr(), a[0]);
+            _mm256_storeu_ps(v.as_mut_ptr().add(8), a[1]);
+        }
+        for (l, &v) in v[..rows].iter().enumerate() {
+            out[16 * q + l][j0 + j] = v;
+        }
+    }
+}
+
+/// Transposes the 8 × 8 block `r[i][j]` to `c[j][i]`.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+    let t: [__m256; 8] = [
+        _mm256_unpacklo_ps(r[0], r[1]),
+        _mm256_unpackhi_ps(r[0], r[1]),
+        _mm256_unpacklo_ps(r[2], r[3]),
+        _mm256_unpackhi_ps(r[2], r[3]),
+        _mm256_unpacklo_ps(r[4], r[5]),
+        _mm256_unpackhi_ps(r[4], r[5]),
+        _mm256_unpacklo_ps(r[6], r[7]),
+        _mm256_unpackhi_ps(r[6], r[7]),
+    ];
+    let u: [__m256; 8] = [
+        _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+        _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
+        _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+        _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
+        _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+        _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
+        _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+        _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
+    ];
+    [
+        _mm256_permute2f128_ps::<0x20>(u[0], u[4]),
+        _mm256_permute2f128_ps::<0x20>(u[1], u[5]),
+        _mm256_permute2f128_ps::<0x20>(u[2], u[6]),
+        _mm256_permute2f128_ps::<0x20>(u[3], u[7]),
+        _mm256_permute2f128_ps::<0x31>(u[0], u[4]),
+        _mm256_permute2f128_ps::<0x31>(u[1], u[5]),
+        _mm256_permute2f128_ps::<0x31>(u[2], u[6]),
+        _mm256_permute2f128_ps::<0x31>(u[3], u[7]),
+    ]
+}
+
+/// Half `h` of panel `q` ([`scalar::pack_panels`](super::scalar::pack_panels)'s
+/// layout) for 8 full rows, `k` values each: 8 × 8 transposes, the `k % 8`
+/// tail copied.
+///
+/// # Safety
+/// Rows `16q + 8h..+8` of `x` exist (`x.len() >= (16q + 8h + 8) · k`),
+/// `panel` holds `16k` values; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn pack_half(x: &[f32], k: usize, r0: usize, h: usize, panel: &mut [f32]) {
+    let mut p = 0;
+    while p + 8 <= k {
+        let mut r = [_mm256_setzero_ps(); 8];
+        for (l, v) in r.iter_mut().enumerate() {
+            // SAFETY: row r0 + l exists and p + 8 <= k.
+            *v = unsafe { _mm256_loadu_ps(x.as_ptr().add((r0 + l) * k + p)) };
+        }
+        for (j, c) in transpose8(r).into_iter().enumerate() {
+            // SAFETY: 16(p + j) + 8h + 8 <= 16k.
+            unsafe { _mm256_storeu_ps(panel.as_mut_ptr().add(16 * (p + j) + 8 * h), c) };
+        }
+        p += 8;
+    }
+    for p in p..k {
+        for l in 0..8 {
+            panel[16 * p + 8 * h + l] = x[(r0 + l) * k + p];
+        }
+    }
+}
+
+/// [`scalar::pack_panels`](super::scalar::pack_panels) with 8 × 8
+/// transposes for every 8 full rows: the same values.
+///
+/// # Panics
+/// If `x` has fewer than `m · k` values or `dst` fewer than the panels.
+pub(super) fn pack_panels(_isa: Avx2Isa, x: &[f32], m: usize, k: usize, dst: &mut [f32]) {
+    assert!(x.len() >= m * k && dst.len() >= m.div_ceil(16) * 16 * k, "pack_panels: shapes");
+    for (q, panel) in dst.chunks_exact_mut(16 * k).take(m.div_ceil(16)).enumerate() {
+        for h in 0..2 {
+            let r0 = 16 * q + 8 * h;
+            if r0 + 8 <= m {
+                // SAFETY: rows r0..r0 + 8 < m exist; the panel has 16k values;
+                // `_isa` proves the features.
+                unsafe { pack_half(x, k, r0, h, panel) };
+            } else {
+                for l in 0..8 {
+                    for p in 0..k {
+                        panel[16 * p + 8 * h + l] = if r0 + l < m { x[(r0 + l) * k + p] } else { 0.0 };
+                    }
+                }
+            }
+        }
+    }
+}
+
+thread_local! {
+    /// Per-thread buffer of [`gemm`]'s weight tile.
+    static GEMM_W: core::cell::RefCell<Vec<Vec<f32>>> = const { core::cell::RefCell::new(Vec::new()) };
+}
+
+/// `out[i][r] = W[r] · x_i` (no bias) for the activations packed in `xp`
+/// (the Q-former's 32 queries and 100 frames, prompts): tiles of [`GW`]
+/// weight rows × 16 activation rows, each weight broadcast from its row
+/// (f32 in place, other formats dequantized [`GW`] rows at a time) against
+/// a 16-lane panel row of activations, so the weights are never transposed
+/// or packed. Bit for bit the twin `scalar::gemm_dot`. `k = 0` writes
+/// nothing (`matmul_q` handles it).
+///
+/// # Panics
+/// If `out` does not have `xp`'s rows, they differ in length, or `w`
+/// holds fewer rows than they ask for.
+pub(super) fn gemm(isa: Avx2Isa, xp: &PanelX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let (m, k) = (xp.m, xp.k);
+    assert_eq!(out.len(), m, "gemm: {} output rows for {m} activation rows", out.len());
+    if m == 0 || k == 0 {
+        return;
+    }
+    let n = out[0].len();
+    assert!(out.iter().all(|o| o.len() == n), "gemm: output rows differ in length");
+    super::check_rows(k, w, n);
+    // f32 rows are read where they lie; other formats are dequantized a
+    // tile at a time. (Copying f32 rows that are a multiple of 4 KB apart,
+    // k = 1024 or 3072, to a padded stride was slower: 36 against 43
+    // GMAC/s, one thread, 32 × 768 × 3072.)
+    let mut buf = if let Rows::F32(_) = w { Vec::new() } else { super::take_spare_len(&GEMM_W, GW * k, 0.0) };
+    let mut j0 = 0;
+    while j0 < n {
+        let nw = GW.min(n - j0);
+        let wt = match w {
+            Rows::F32(d) => &d[j0 * k..(j0 + nw) * k],
+            _ => {
+                dequant(isa, k, w.sub(k, j0, j0 + nw), &mut buf[..nw * k]);
+                &buf[..nw * k]
+            }
+        };
+        for q in 0..m.div_ceil(16) {
+            // SAFETY: `_isa` proves the features; `wt` holds nw rows of k.
+            unsafe {
+                match nw {
+                    6 => gemm_tile_into::<6>(xp, q, wt, j0, out),
+                    5 => gemm_tile_into::<5>(xp, q, wt, j0, out),
+                    4 => gemm_tile_into::<4>(xp, q, wt, j0, out),
+                    3 => gemm_tile_into::<3>(xp, q, wt, j0, out),
+                    2 => gemm_tile_into::<2>(xp, q, wt, j0, out),
+                    _ => gemm_tile_into::<1>(xp, q, wt, j0, out),
+                }
+            }
+        }
+        j0 += nw;
+    }
+    super::give_back(&GEMM_W, buf);
 }
 
 /// Weight rows per block of [`dot_rows_words`]: 4 rows × 2 words = 8
