@@ -714,6 +714,56 @@ mod tests {
         eprintln!("{cases} small-GEMM cases");
     }
 
+    /// The f32 GEMV of several activation rows (beams; int8 passes its
+    /// columns in chunks when rows are long) gives each row the bits of
+    /// that row run alone, for every kernel.
+    #[test]
+    fn gemv_rows_match_one_row_at_a_time() {
+        use crate::quant::format::QMatrix;
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut vec = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+                })
+                .collect()
+        };
+        let mut cases = 0;
+        for kernel in available_kernels().into_iter().filter_map(Kernel::new) {
+            for scheme in [QuantScheme::F32, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }] {
+                for k in [64usize, 1024, 1056, 2080, 2567] {
+                    if scheme.validate(k).is_err() {
+                        continue;
+                    }
+                    for n in [1usize, 3, 6] {
+                        let q = QMatrix::quantize(&vec(n * k), n, k, scheme).unwrap();
+                        let x = vec(8 * k);
+                        let alone: Vec<Vec<f32>> = (0..8)
+                            .map(|i| {
+                                let mut o = vec![f32::NAN; n];
+                                kernel.gemv(&x[i * k..(i + 1) * k], k, q.rows(0, n), &mut [&mut o[..]]);
+                                o
+                            })
+                            .collect();
+                        for m in 2..=8 {
+                            let mut o = vec![f32::NAN; m * n];
+                            kernel.gemv(&x, k, q.rows(0, n), &mut o.chunks_mut(n).collect::<Vec<_>>());
+                            for (i, row) in o.chunks(n).enumerate() {
+                                let same = row.iter().zip(&alone[i]).all(|(a, b)| a.to_bits() == b.to_bits());
+                                assert!(same, "{} {scheme} m={m} n={n} k={k}: row {i}", kernel.name(scheme));
+                            }
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+        eprintln!("{cases} multi-row GEMV cases");
+    }
+
     #[test]
     fn names() {
         let k = Kernel::scalar();

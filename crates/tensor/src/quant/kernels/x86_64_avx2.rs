@@ -201,15 +201,57 @@ unsafe fn dot_rows<L: Load8, const RR: usize, const MX: usize>(
     k: usize,
     w: *const L::Elem,
 ) -> [[f32; RR]; MX] {
-    let mut a0 = [[_mm256_setzero_ps(); RR]; MX];
-    let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
-    let mut j = 0;
-    // SAFETY (all loads below): `j + 16 <= k`, `j + 8 <= k`, or the tail of
-    // `k - j < 8` elements copied through `pad`.
-    while j + 16 <= k {
+    let mut a = (zero_acc(), zero_acc());
+    // SAFETY: the caller's contract, for the whole row.
+    unsafe { dot_rows_range::<L, RR, MX>(x, k, w, (0, k), &mut a) };
+    finish_acc(&a)
+}
+
+/// Zeroed accumulators of [`dot_rows`].
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+fn zero_acc<const RR: usize, const MX: usize>() -> Acc<RR, MX> {
+    [[_mm256_setzero_ps(); RR]; MX]
+}
+
+/// [`dot_rows`]'s result from its two accumulators.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+fn finish_acc<const RR: usize, const MX: usize>((a0, a1): &(Acc<RR, MX>, Acc<RR, MX>)) -> [[f32; RR]; MX] {
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = hsum(_mm256_add_ps(a0[i][r], a1[i][r]));
+        }
+    }
+    out
+}
+
+/// [`dot_rows`]'s steps over columns `j0..j1` (`j0 % 16 == 0`; `j1 % 16
+/// == 0` or `j1 = k`, which also runs the 8-wide step and the tail), added
+/// to `a`: running `0..k` in such pieces is the same operations as one call.
+///
+/// # Safety
+/// As [`dot_rows`]; `j0 <= j1 <= k`.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_range<L: Load8, const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const L::Elem,
+    (j0, j1): (usize, usize),
+    (a0, a1): &mut (Acc<RR, MX>, Acc<RR, MX>),
+) {
+    let mut j = j0;
+    // SAFETY (all loads below): `j + 16 <= j1 <= k`, `j + 8 <= k`, or the
+    // tail of `k - j < 8` elements copied through `pad`.
+    while j + 16 <= j1 {
         // SAFETY: in bounds per the SAFETY note above / the fn contract; ISA token proves the features.
-        unsafe { step16::<L, RR, MX>(x, k, w, j, &mut a0, &mut a1) };
+        unsafe { step16::<L, RR, MX>(x, k, w, j, a0, a1) };
         j += 16;
+    }
+    if j1 < k {
+        return;
     }
     if j + 8 <= k {
         for r in 0..RR {
@@ -237,13 +279,64 @@ unsafe fn dot_rows<L: Load8, const RR: usize, const MX: usize>(
             }
         }
     }
-    let mut out = [[0.0; RR]; MX];
-    for i in 0..MX {
-        for r in 0..RR {
-            out[i][r] = hsum(_mm256_add_ps(a0[i][r], a1[i][r]));
+}
+
+/// Columns per pass of the int8 beams ([`beams_i8`]): `MX_MAX` activation
+/// rows of 1024 f32 (20 KB) stay in L1 across the task's weight rows.
+const BEAM_CHUNK: usize = 1024;
+
+/// Per-channel int8 for `MX > 1` activation rows and rows of `k >
+/// BEAM_CHUNK`: [`rows_block`]'s results for weight rows `r0..r0 + nr`
+/// (`nr % RR == 0`), with the columns in passes of [`BEAM_CHUNK`] over all
+/// of these rows, each row's accumulators kept between passes. At `k =
+/// 2560` five rows of `x` (50 KB) do not fit L1, and reading them again
+/// for every weight row held the beams to about 23 G multiply-adds/s per
+/// core, against 35 at `k = 640` (one thread, weights in L3). With the
+/// passes 2560² ran at 35; with the next rows' prefetch as well, 2
+/// threads, weights from DRAM: 2560² 51–55 against 34–37 without it,
+/// 10240 × 2560 53–55 against 34–35, 2560 × 10240 42–44 against 36–37.
+/// The same operations per row as [`rows_block`], so the same bits.
+///
+/// # Safety
+/// As [`rows_block`] for rows `r0..r0 + nr`.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn beams_i8<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    (q, s): (&[i8], &[f32]),
+    (r0, nr): (usize, usize),
+    outs: &mut [&mut [f32]],
+) {
+    let nb = nr / RR;
+    let mut acc = vec![(zero_acc::<RR, MX>(), zero_acc::<RR, MX>()); nb];
+    let mut j0 = 0;
+    while j0 < k {
+        let j1 = (j0 + BEAM_CHUNK).min(k);
+        for (b, a) in acc.iter_mut().enumerate() {
+            // The next row block's columns of this pass (after the last
+            // block, the first block's of the next pass), into L1: the
+            // hardware prefetchers do not follow 1 KB runs `k` bytes apart.
+            let (row, col) = if b + 1 < nb { (r0 + (b + 1) * RR, j0) } else { (r0, j1) };
+            for r in row..row + RR {
+                let run = q.as_ptr().wrapping_add(r * k + col);
+                for l in (0..BEAM_CHUNK.min(k - col)).step_by(64) {
+                    // A prefetch never faults; the address is only a hint.
+                    _mm_prefetch::<_MM_HINT_T0>(run.wrapping_add(l).cast());
+                }
+            }
+            // SAFETY: rows r0 + b·RR..+RR inside `q` (the contract), columns j0..j1.
+            unsafe { dot_rows_range::<I8s, RR, MX>(x, k, q.as_ptr().add((r0 + b * RR) * k), (j0, j1), a) };
+        }
+        j0 = j1;
+    }
+    for (b, a) in acc.iter().enumerate() {
+        let v = finish_acc(a);
+        for (o, vi) in outs.iter_mut().zip(v) {
+            for (r, v) in vi.into_iter().enumerate() {
+                o[r0 + b * RR + r] = v * s[r0 + b * RR + r];
+            }
         }
     }
-    out
 }
 
 /// Group-wise int8, `g % 16 == 0`, `MX` activation rows (as [`dot_rows`]).
@@ -382,6 +475,21 @@ fn gemv_mx<const MX: usize>(_isa: Avx2Isa, x: &[f32], k: usize, w: Rows<'_>, out
         _ => 1,
     };
     let mut r0 = 0;
+    if let Rows::I8(q, s) = w
+        && MX > 1
+        && k > BEAM_CHUNK
+    {
+        r0 = n / rb * rb;
+        // SAFETY: `_isa` proves the target features; the caller's
+        // `check_rows` bounds rows 0..r0 <= n, and every xp[i] has k values.
+        unsafe {
+            if rb == 2 {
+                beams_i8::<2, MX>(xp, k, (q, s), (0, r0), outs)
+            } else {
+                beams_i8::<1, MX>(xp, k, (q, s), (0, r0), outs)
+            }
+        }
+    }
     while r0 < n {
         // SAFETY: `_isa` proves the target features; the caller's
         // `check_rows` bounds rows r0..r0 + RR <= n, and every xp[i] has k
