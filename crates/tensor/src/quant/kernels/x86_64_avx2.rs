@@ -701,15 +701,17 @@ type GemmAcc<const NW: usize> = [[__m256; 2]; NW];
 /// `Σ_p w_j[p] · x_i[p]` for `NW` weight rows and the 16 activation rows
 /// of one panel (`xt[p][16]`): each sum runs over `p` in order by fused
 /// multiply-adds, one lane per activation row, so every output depends only
-/// on its two rows.
+/// on its two rows. Every second step prefetches a line of `pf` (the next
+/// tile's weights, up to `32k` bytes) into L1: the Q-former (criterion
+/// `qformer`, three alternating rounds) 58.6–65.7 against 62.4–69.7 ms f32.
 ///
 /// # Safety
 /// `xt..+16k` and each `w[j]..+k` readable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn gemm_tile<const NW: usize>(xt: *const f32, w: [*const f32; NW], k: usize) -> GemmAcc<NW> {
+unsafe fn gemm_tile<const NW: usize>(xt: *const f32, w: [*const f32; NW], k: usize, pf: &[u8]) -> GemmAcc<NW> {
     let mut acc = [[_mm256_setzero_ps(); 2]; NW];
-    for p in 0..k {
+    let mut step = |p: usize| {
         // SAFETY: p < k: inside the panel and every weight row.
         unsafe {
             let (x0, x1) = (_mm256_loadu_ps(xt.add(16 * p)), _mm256_loadu_ps(xt.add(16 * p + 8)));
@@ -719,6 +721,18 @@ unsafe fn gemm_tile<const NW: usize>(xt: *const f32, w: [*const f32; NW], k: usi
                 acc[j][1] = _mm256_fmadd_ps(b, x1, acc[j][1]);
             }
         }
+    };
+    let mut p = 0;
+    while p + 2 <= k {
+        step(p);
+        step(p + 1);
+        if 32 * p < pf.len() {
+            _mm_prefetch::<_MM_HINT_T0>(pf.as_ptr().wrapping_add(32 * p).cast());
+        }
+        p += 2;
+    }
+    if p < k {
+        step(p);
     }
     acc
 }
@@ -729,7 +743,14 @@ unsafe fn gemm_tile<const NW: usize>(xt: *const f32, w: [*const f32; NW], k: usi
 /// # Safety
 /// Features present.
 #[target_feature(enable = "avx2,fma,f16c")]
-unsafe fn gemm_tile_into<const NW: usize>(xp: &PanelX, q: usize, w: &[f32], j0: usize, out: &mut [&mut [f32]]) {
+unsafe fn gemm_tile_into<const NW: usize>(
+    xp: &PanelX,
+    q: usize,
+    w: &[f32],
+    pf: &[u8],
+    j0: usize,
+    out: &mut [&mut [f32]],
+) {
     let k = xp.k;
     let mut wp = [core::ptr::null(); NW];
     for (j, p) in wp.iter_mut().enumerate() {
@@ -737,7 +758,7 @@ unsafe fn gemm_tile_into<const NW: usize>(xp: &PanelX, q: usize, w: &[f32], j0: 
     }
     // SAFETY: the panel holds 16k values (`PanelX::panel`), each weight
     // row k; the caller's features.
-    let acc = unsafe { gemm_tile::<NW>(xp.panel(q).as_ptr(), wp, k) };
+    let acc = unsafe { gemm_tile::<NW>(xp.panel(q).as_ptr(), wp, k, pf) };
     let rows = (xp.m - 16 * q).min(16);
     for (j, a) in acc.iter().enumerate() {
         let mut v = [0.0f32; 16];
@@ -842,6 +863,23 @@ pub(super) fn pack_panels(_isa: Avx2Isa, x: &[f32], m: usize, k: usize, dst: &mu
     }
 }
 
+/// The stored bytes of weight rows `j..j + GW` (fewer at the end), which
+/// [`gemm`] prefetches while it runs the tile before them.
+fn next_tile_bytes<'w>(w: Rows<'w>, k: usize, j: usize, n: usize) -> &'w [u8] {
+    let j1 = (j + GW).min(n);
+    if j >= j1 {
+        return &[];
+    }
+    let (p, len): (*const u8, usize) = match w.sub(k, j, j1) {
+        Rows::F32(d) => (d.as_ptr().cast(), 4 * d.len()),
+        Rows::F16(d) | Rows::BF16(d) => (d.as_ptr().cast(), 2 * d.len()),
+        Rows::I8(q, _) | Rows::I8G(q, _, _) => (q.as_ptr().cast(), q.len()),
+        Rows::I4(q, _) | Rows::I4G(q, _, _) => (q.as_ptr(), q.len()),
+    };
+    // SAFETY: the bytes of a slice of `w` (borrowed for 'w), as bytes.
+    unsafe { core::slice::from_raw_parts(p, len) }
+}
+
 thread_local! {
     /// Per-thread buffer of [`gemm`]'s weight tile.
     static GEMM_W: core::cell::RefCell<Vec<Vec<f32>>> = const { core::cell::RefCell::new(Vec::new()) };
@@ -882,16 +920,17 @@ pub(super) fn gemm(isa: Avx2Isa, xp: &PanelX, w: Rows<'_>, out: &mut [&mut [f32]
                 &buf[..nw * k]
             }
         };
+        let pf = next_tile_bytes(w, k, j0 + nw, n);
         for q in 0..m.div_ceil(16) {
             // SAFETY: `_isa` proves the features; `wt` holds nw rows of k.
             unsafe {
                 match nw {
-                    6 => gemm_tile_into::<6>(xp, q, wt, j0, out),
-                    5 => gemm_tile_into::<5>(xp, q, wt, j0, out),
-                    4 => gemm_tile_into::<4>(xp, q, wt, j0, out),
-                    3 => gemm_tile_into::<3>(xp, q, wt, j0, out),
-                    2 => gemm_tile_into::<2>(xp, q, wt, j0, out),
-                    _ => gemm_tile_into::<1>(xp, q, wt, j0, out),
+                    6 => gemm_tile_into::<6>(xp, q, wt, pf, j0, out),
+                    5 => gemm_tile_into::<5>(xp, q, wt, pf, j0, out),
+                    4 => gemm_tile_into::<4>(xp, q, wt, pf, j0, out),
+                    3 => gemm_tile_into::<3>(xp, q, wt, pf, j0, out),
+                    2 => gemm_tile_into::<2>(xp, q, wt, pf, j0, out),
+                    _ => gemm_tile_into::<1>(xp, q, wt, pf, j0, out),
                 }
             }
         }
