@@ -7,7 +7,7 @@
 //! * group-wise int: `out[r] = Σ_g s[r][g] · (Σ_{j in g} q[r][j] · x[j])`
 //!
 //! Sums run left to right in f32. The SIMD kernels use the same grouping
-//! (per-group partial sums, then the scale; AVX-512 with groups of 32 scales
+//! (per-group partial sums, then the scale; AVX-512 and AVX2 with groups of 32 scale
 //! each block's weights first instead) but split each sum over vector
 //! lanes, so they agree up to f32 rounding.
 

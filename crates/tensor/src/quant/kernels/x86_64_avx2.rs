@@ -547,6 +547,9 @@ unsafe fn rows_block<const RR: usize, const MX: usize>(
                 }
                 v
             }
+            Rows::I4G(q, s, 32) => {
+                i4g32_rows::<RR, MX>(x, k, q.as_ptr().add(r0 * k / 2), s.as_ptr().add(r0 * (k / 32)))
+            }
             Rows::I4G(q, s, g) => {
                 i4_group_rows::<RR, MX>(x, k, g, q.as_ptr().add(r0 * k / 2), s.as_ptr().add(r0 * (k / g)))
             }
@@ -590,6 +593,56 @@ unsafe fn i4_group_rows<const RR: usize, const MX: usize>(
     for i in 0..MX {
         for r in 0..RR {
             out[i][r] = hsum(tot[i][r]);
+        }
+    }
+    out
+}
+
+/// Int4 with group 32 for `RR` rows and `MX` activation rows: each block's
+/// unpacked weights are multiplied by its scale first (the dequantized
+/// weights, bit for bit), then summed against `x` as in [`i4_blocks`].
+/// [`i4_group_rows`] (a sum per group, then its scale: 3 accumulators per
+/// pair) spilled for 5 beams; this is 22–24 against 16–18 G
+/// multiply-adds/s per core for 5 beams (one thread, 2560² and 640 × 10240),
+/// 40–43 against 31–34 on two threads from DRAM. Larger groups keep
+/// [`i4_group_rows`], one multiply per group rather than per block (one row
+/// of group 128 the scale-first way read 6.3–6.9 GB/s against 7.3–8.4, in
+/// one alternating pair of runs).
+///
+/// # Safety
+/// Each `x[i]..x[i]+k`, `w..w+RR*k/2`, `s..s+RR*(k/32)` readable; features
+/// present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn i4g32_rows<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    k: usize,
+    w: *const u8,
+    s: *const u16,
+) -> [[f32; RR]; MX] {
+    let ng = k / 32;
+    let mut a0 = [[_mm256_setzero_ps(); RR]; MX];
+    let mut a1 = [[_mm256_setzero_ps(); RR]; MX];
+    for b in 0..k / 32 {
+        for r in 0..RR {
+            // SAFETY: block b of row r and its group's scale, as the caller guarantees.
+            let (q, sv) = unsafe { (load_i4_block(w.add(r * k / 2 + 16 * b)), splat_f16(*s.add(r * ng + b))) };
+            let q =
+                [_mm256_mul_ps(q[0], sv), _mm256_mul_ps(q[1], sv), _mm256_mul_ps(q[2], sv), _mm256_mul_ps(q[3], sv)];
+            for i in 0..MX {
+                // SAFETY: block b of x[i], as the caller guarantees.
+                let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x[i].add(32 * b + o))) };
+                a0[i][r] = _mm256_fmadd_ps(q[0], xv[0], a0[i][r]);
+                a1[i][r] = _mm256_fmadd_ps(q[1], xv[1], a1[i][r]);
+                a0[i][r] = _mm256_fmadd_ps(q[2], xv[2], a0[i][r]);
+                a1[i][r] = _mm256_fmadd_ps(q[3], xv[3], a1[i][r]);
+            }
+        }
+    }
+    let mut out = [[0.0; RR]; MX];
+    for i in 0..MX {
+        for r in 0..RR {
+            out[i][r] = hsum(_mm256_add_ps(a0[i][r], a1[i][r]));
         }
     }
     out
