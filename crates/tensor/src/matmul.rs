@@ -4,7 +4,7 @@
 //! (0.20 → 0.21 swapped alpha/beta) touches nothing else.
 //!
 //! On hosts whose quant kernel has a small-m GEMM (AVX2 without AVX-512),
-//! products of 9 to 512 rows of up to 4096 go there instead
+//! products of 9 to 512 rows (and up to 2²¹ activations) go there instead
 //! ([`linear_on_quant_kernel`]).
 //!
 //! Determinism: the output columns are cut into blocks of [`COL_BLOCK`]

@@ -13,13 +13,13 @@
 //!   ([`gemv_dense_products`]): the decode GEMV's exact integers, so each
 //!   row is bit-identical to that row decoded alone. Q-former layers (32
 //!   queries, 100 frames) and prompts up to 512 tokens.
-//! * **Prompts on AVX2 without AVX-512** (9 to 512 rows of `k <= 4096`,
-//!   every scheme): `x` packed once per call as 16-row panels, every task
+//! * **Prompts on AVX2 without AVX-512** (9 to 512 rows, up to 2²¹
+//!   activations, every scheme): `x` packed once per call as 16-row panels, every task
 //!   running [`SMALL_GEMM_PANEL`] output channels as tiles of 6 weight rows
 //!   broadcast against the panels ([`small_gemm_products`],
 //!   `kernels/x86_64_avx2.rs`): no weight is transposed or packed, and f32
 //!   weights are read in place. The Q-former's products, and OPT prompts
-//!   but for `fc2` (`k = 10240`).
+//!   (`fc2`, `k = 10240`, up to 204 rows).
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.

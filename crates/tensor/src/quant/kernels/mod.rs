@@ -151,15 +151,16 @@ mod x86_64_avx512;
 ///   * m = 64: 2560² 85 / 71, 10240 × 2560 87 / 72, 2560 × 10240 87 / 59;
 ///   * m = 128: 91 / 81, 90 / 81, 87 / 73;
 ///   * m = 300: 88 / 79, 90 / 84, and 60 / 78 at k = 10240 (hence
-///     [`SMALL_GEMM_MAX_K`]);
+///     [`SMALL_GEMM_MAX_MK`]);
 ///   * m = 512: 86 / 87, 90 / 84, 28 / 78.
 pub(crate) const SMALL_GEMM_MAX_M: usize = 512;
 
-/// Longest rows [`Kernel::gemm`] runs: a 16-row activation panel of
-/// `64 · k` bytes (256 KB) stays in the 512 KB L2 while every weight tile
-/// of a task streams past it. At `k = 10240` it does not, and dequant +
-/// faer is faster (see [`SMALL_GEMM_MAX_M`]).
-pub(crate) const SMALL_GEMM_MAX_K: usize = 4096;
+/// Most activations (`m · k`) [`Kernel::gemm`] runs: 8 MB of f32, half the
+/// L3, which every weight tile streams past once per panel. Int8, `k =
+/// 10240`, 2 threads, G multiply-adds/s against dequant + faer: m = 64 79
+/// / 53, 128 80 / 64, 200 70 / 66 (2.05 M activations), 256 52 / 69, 300
+/// 60 / 78, 512 28 / 78.
+pub(crate) const SMALL_GEMM_MAX_MK: usize = 1 << 21;
 
 /// Environment variable that forces a kernel: `scalar`, `avx2`, `avx512` or `amx`.
 pub const KERNEL_ENV: &str = "AVBLIP_KERNEL";
@@ -498,12 +499,12 @@ impl Kernel {
 
     /// Whether [`Kernel::gemm`] runs products of `m` rows of `k` (where the
     /// decode GEMV does not, `m > GEMV_MAX_M`): with AVX2 but not AVX-512,
-    /// up to [`SMALL_GEMM_MAX_M`] rows of at most [`SMALL_GEMM_MAX_K`], any
-    /// scheme. A function of the shape only.
+    /// up to [`SMALL_GEMM_MAX_M`] rows and [`SMALL_GEMM_MAX_MK`] activations,
+    /// any scheme. A function of the shape only.
     pub(crate) fn small_gemm(&self, m: usize, k: usize) -> bool {
         #[cfg(target_arch = "x86_64")]
         if let Inner::Avx2(_) = self.inner {
-            return (crate::quant::GEMV_MAX_M + 1..=SMALL_GEMM_MAX_M).contains(&m) && k <= SMALL_GEMM_MAX_K;
+            return (crate::quant::GEMV_MAX_M + 1..=SMALL_GEMM_MAX_M).contains(&m) && m * k <= SMALL_GEMM_MAX_MK;
         }
         let _ = (m, k);
         false
