@@ -296,7 +296,15 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     // can differ (the amx kernel's GEMV is the AVX-512 one; int8 decode on VNNI
     // is fixed point; int4-g32 is fixed point for one row only).
     let (decode_kernel, prefill_kernel) = if scheme == QuantScheme::F32 {
-        ("faer-f32".to_string(), "faer-f32".to_string())
+        // f32 weights run `matmul::linear`: faer, or the kernel's own GEMM
+        // for prompts where it has one.
+        let hidden = model.config.hidden_size;
+        let prefill = if avblip_tensor::matmul::linear_on_quant_kernel(ids.len(), hidden) {
+            selected_kernel()?.matmul_name(scheme, ids.len(), hidden)
+        } else {
+            "faer-f32"
+        };
+        ("faer-f32".to_string(), prefill.to_string())
     } else {
         let k = selected_kernel()?;
         let hidden = model.config.hidden_size;

@@ -406,13 +406,23 @@ impl Kernel {
     /// runs for `m` rows of `k` finite values: [`Kernel::gemv_name`] for
     /// decode (`m <= GEMV_MAX_M`); up to `FUSED_GEMM_MAX_M` (512) rows on
     /// VNNI, per-channel int8 runs on dense fused digits, the decode GEMV's
-    /// integers ([`Kernel::decode_name`]); else [`Kernel::name`] (dequant + faer,
-    /// or the tiles of the `amx` kernel).
+    /// integers ([`Kernel::decode_name`]); with AVX2 alone, where
+    /// `Kernel::small_gemm` holds, `x86_64-*-avx2-panel` (its own GEMM on
+    /// activation panels); else [`Kernel::name`] (dequant + faer, or the tiles
+    /// of the `amx` kernel).
     pub fn matmul_name(&self, scheme: QuantScheme, m: usize, k: usize) -> &'static str {
         if m <= super::matmul::GEMV_MAX_M {
             self.gemv_name(scheme, m, k)
         } else if m <= super::matmul::FUSED_GEMM_MAX_M && self.fused_gemv(scheme, k) {
             self.decode_name(scheme)
+        } else if self.small_gemm(m, k) {
+            match scheme {
+                QuantScheme::F32 => "x86_64-f32-avx2-panel",
+                QuantScheme::F16 => "x86_64-f16f32-avx2-panel",
+                QuantScheme::BF16 => "x86_64-bf16f32-avx2-panel",
+                QuantScheme::Int8 { .. } => "x86_64-i8f32-avx2-panel",
+                QuantScheme::Int4 { .. } => "x86_64-i4f32-avx2-panel",
+            }
         } else {
             self.name(scheme)
         }
