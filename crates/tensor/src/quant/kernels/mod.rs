@@ -669,14 +669,9 @@ mod tests {
         }
     }
 
-    /// Every kernel with a small-m GEMM gives its twin's bits
-    /// (`scalar::gemm_dot` on the scalar dequantization): row tails of the
-    /// 16-row panels, every tile width, odd `k`, each scheme.
-    #[test]
-    fn small_gemm_is_bit_identical_to_twin() {
-        use crate::quant::format::QMatrix;
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut vec = |n: usize| -> Vec<f32> {
+    /// A generator of `n` xorshift values in [-1, 1) per call.
+    fn values(mut state: u64) -> impl FnMut(usize) -> Vec<f32> {
+        move |n| {
             (0..n)
                 .map(|_| {
                     state ^= state << 13;
@@ -685,7 +680,16 @@ mod tests {
                     (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
                 })
                 .collect()
-        };
+        }
+    }
+
+    /// Every kernel with a small-m GEMM gives its twin's bits
+    /// (`scalar::gemm_dot` on the scalar dequantization): row tails of the
+    /// 16-row panels, every tile width, odd `k`, each scheme.
+    #[test]
+    fn small_gemm_is_bit_identical_to_twin() {
+        use crate::quant::format::QMatrix;
+        let mut vec = values(0x9e37_79b9_7f4a_7c15);
         let schemes =
             [QuantScheme::F32, QuantScheme::F16, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }];
         let kernels: Vec<Kernel> =
@@ -731,17 +735,7 @@ mod tests {
     #[test]
     fn gemv_rows_match_one_row_at_a_time() {
         use crate::quant::format::QMatrix;
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut vec = |n: usize| -> Vec<f32> {
-            (0..n)
-                .map(|_| {
-                    state ^= state << 13;
-                    state ^= state >> 7;
-                    state ^= state << 17;
-                    (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-                })
-                .collect()
-        };
+        let mut vec = values(0x2545_f491_4f6c_dd1d);
         let mut cases = 0;
         for kernel in available_kernels().into_iter().filter_map(Kernel::new) {
             for scheme in [QuantScheme::F32, QuantScheme::Int8 { group: 0 }, QuantScheme::Int4 { group: 32 }] {

@@ -214,7 +214,7 @@ fn zero_acc<const RR: usize, const MX: usize>() -> Acc<RR, MX> {
     [[_mm256_setzero_ps(); RR]; MX]
 }
 
-/// [`dot_rows`]'s result from its two accumulators.
+/// [`dot_rows`]'s (and [`i4g32_rows`]') result from its two accumulators.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
 fn finish_acc<const RR: usize, const MX: usize>((a0, a1): &(Acc<RR, MX>, Acc<RR, MX>)) -> [[f32; RR]; MX] {
@@ -401,14 +401,8 @@ unsafe fn i4_blocks<const RR: usize, const MX: usize>(
         for r in 0..RR {
             // SAFETY: block b of row r, as the caller guarantees.
             let q = unsafe { load_i4_block(w.add(r * k / 2 + 16 * b)) };
-            for i in 0..MX {
-                // SAFETY: block b of x[i], as the caller guarantees.
-                let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x[i].add(32 * b + o))) };
-                a0[i][r] = _mm256_fmadd_ps(q[0], xv[0], a0[i][r]);
-                a1[i][r] = _mm256_fmadd_ps(q[1], xv[1], a1[i][r]);
-                a0[i][r] = _mm256_fmadd_ps(q[2], xv[2], a0[i][r]);
-                a1[i][r] = _mm256_fmadd_ps(q[3], xv[3], a1[i][r]);
-            }
+            // SAFETY: block b of every x[i], as the caller guarantees.
+            unsafe { block_fmas::<RR, MX>(x, b, r, q, &mut a0, &mut a1) };
         }
     }
     let mut out = [[_mm256_setzero_ps(); RR]; MX];
@@ -418,6 +412,31 @@ unsafe fn i4_blocks<const RR: usize, const MX: usize>(
         }
     }
     out
+}
+
+/// Weight row `r`'s unpacked block `q` (32 weights) against block `b` of
+/// every activation row: `a0 += q₀·x₀ + q₂·x₂`, `a1 += q₁·x₁ + q₃·x₃`.
+///
+/// # Safety
+/// Block `b` of every `x[i]` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn block_fmas<const RR: usize, const MX: usize>(
+    x: [*const f32; MX],
+    b: usize,
+    r: usize,
+    q: [__m256; 4],
+    a0: &mut Acc<RR, MX>,
+    a1: &mut Acc<RR, MX>,
+) {
+    for i in 0..MX {
+        // SAFETY: block b of x[i], as the caller guarantees.
+        let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x[i].add(32 * b + o))) };
+        a0[i][r] = _mm256_fmadd_ps(q[0], xv[0], a0[i][r]);
+        a1[i][r] = _mm256_fmadd_ps(q[1], xv[1], a1[i][r]);
+        a0[i][r] = _mm256_fmadd_ps(q[2], xv[2], a0[i][r]);
+        a1[i][r] = _mm256_fmadd_ps(q[3], xv[3], a1[i][r]);
+    }
 }
 
 /// Most activation rows per pass over a block of int4 weight rows (5 beams
@@ -629,23 +648,11 @@ unsafe fn i4g32_rows<const RR: usize, const MX: usize>(
             let (q, sv) = unsafe { (load_i4_block(w.add(r * k / 2 + 16 * b)), splat_f16(*s.add(r * ng + b))) };
             let q =
                 [_mm256_mul_ps(q[0], sv), _mm256_mul_ps(q[1], sv), _mm256_mul_ps(q[2], sv), _mm256_mul_ps(q[3], sv)];
-            for i in 0..MX {
-                // SAFETY: block b of x[i], as the caller guarantees.
-                let xv = unsafe { [0, 8, 16, 24].map(|o| _mm256_loadu_ps(x[i].add(32 * b + o))) };
-                a0[i][r] = _mm256_fmadd_ps(q[0], xv[0], a0[i][r]);
-                a1[i][r] = _mm256_fmadd_ps(q[1], xv[1], a1[i][r]);
-                a0[i][r] = _mm256_fmadd_ps(q[2], xv[2], a0[i][r]);
-                a1[i][r] = _mm256_fmadd_ps(q[3], xv[3], a1[i][r]);
-            }
+            // SAFETY: block b of every x[i], as the caller guarantees.
+            unsafe { block_fmas::<RR, MX>(x, b, r, q, &mut a0, &mut a1) };
         }
     }
-    let mut out = [[0.0; RR]; MX];
-    for i in 0..MX {
-        for r in 0..RR {
-            out[i][r] = hsum(_mm256_add_ps(a0[i][r], a1[i][r]));
-        }
-    }
-    out
+    finish_acc(&(a0, a1))
 }
 
 /// `dst[0..len] = L(w[0..len]) · scale` (`scale = None`: no multiply).
