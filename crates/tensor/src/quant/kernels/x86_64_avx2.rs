@@ -3,13 +3,16 @@
 //! Same structure as the AVX-512 file: weights widened to f32 in registers,
 //! four rows per activation load, the same per-row operations for `R = 4`
 //! and `R = 1`; for int4 and int8, up to five activation rows (beams) share
-//! each unpacked weight vector, again with each row's operations unchanged.
+//! each unpacked weight vector, again with each row's operations unchanged
+//! (int8 beams run long rows in column passes, [`beams_i8`]; int4-g32
+//! scales each block before its dot products, [`i4g32_rows`]).
 //! Tails (`k % 8`) go through a zero-padded stack buffer, as AVX2 has no
 //! byte-granular masked loads.
 //!
-//! Prompts and the Q-former (9 to 512 activation rows) run a GEMM of their
-//! own ([`gemm`]): activations packed once as 16-row panels, weights
-//! broadcast from their rows, 6 × 16 outputs per tile.
+//! Prompts and the Q-former (9 to 512 activation rows, up to 2²¹
+//! activations) run a GEMM of their own ([`gemm`]): activations packed once
+//! as 16-row panels, weights broadcast from their rows, 6 × 16 outputs per
+//! tile.
 //!
 //! One activation row of per-channel int8 or int4-g32 (decode) runs on the
 //! 24-bit fixed point of `fixed.rs` instead, as two 12-bit words per value
