@@ -216,17 +216,9 @@ fn check_shapes(x: &[f32], w: &QMatrix<'_>, bias: Option<&[f32]>, out: &[f32], m
 /// one parallel pass over the column blocks of all products.
 fn gemv_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) {
     let xp = kernel.pack_gemv_x(products[0].w.scheme(), x, m, k);
-    let (specs, tasks) = product_tasks(products, m, gemv_task_rows);
-    tasks.into_par_iter().for_each(|(j, r0, mut block)| {
-        let (w, bias) = specs[j];
-        let nr = block[0].len();
-        match &xp {
-            Some(xp) => kernel.gemv_fixed(xp, w.rows(r0, r0 + nr), &mut block),
-            None => kernel.gemv(x, k, w.rows(r0, r0 + nr), &mut block),
-        }
-        for o_i in block {
-            add_bias(o_i, bias, r0);
-        }
+    product_pass(products, m, gemv_task_rows, |w, block| match &xp {
+        Some(xp) => kernel.gemv_fixed(xp, w, block),
+        None => kernel.gemv(x, k, w, block),
     });
 }
 
@@ -283,15 +275,7 @@ fn dense(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
 /// 10240 1.02 / 1.05 (n × k after m).
 fn gemv_dense_products(kernel: Kernel, x: &[f32], m: usize, k: usize, products: &mut [QProduct<'_, '_>]) -> bool {
     let Some(xp) = kernel.pack_dense_x(products[0].w.scheme(), x, m, k) else { return false };
-    let (specs, tasks) = product_tasks(products, m, gemv_task_rows);
-    tasks.into_par_iter().for_each(|(j, r0, mut block)| {
-        let (w, bias) = specs[j];
-        let nr = block[0].len();
-        kernel.gemv_fixed(&xp, w.rows(r0, r0 + nr), &mut block);
-        for o_i in block {
-            add_bias(o_i, bias, r0);
-        }
-    });
+    product_pass(products, m, gemv_task_rows, |w, block| kernel.gemv_fixed(&xp, w, block));
     true
 }
 
@@ -307,11 +291,24 @@ const SMALL_GEMM_PANEL: usize = 96;
 /// channels each.
 fn small_gemm_products(kernel: Kernel, x: &[f32], m: usize, products: &mut [QProduct<'_, '_>]) {
     let xp = PanelX::pack(&kernel, x, m, products[0].w.k());
-    let (specs, tasks) = product_tasks(products, m, |_, _| SMALL_GEMM_PANEL);
+    product_pass(products, m, |_, _| SMALL_GEMM_PANEL, |w, block| kernel.gemm(&xp, w, block));
+}
+
+/// One parallel pass over the column blocks of every product
+/// ([`product_tasks`], `task_rows(w, m)` channels each): `f(rows, block)`
+/// writes a block's outputs (no bias) for its weight rows, then the block's
+/// bias is added.
+fn product_pass(
+    products: &mut [QProduct<'_, '_>],
+    m: usize,
+    task_rows: impl Fn(&QMatrix<'_>, usize) -> usize,
+    f: impl Fn(Rows<'_>, &mut [&mut [f32]]) + Sync,
+) {
+    let (specs, tasks) = product_tasks(products, m, task_rows);
     tasks.into_par_iter().for_each(|(j, r0, mut block)| {
         let (w, bias) = specs[j];
         let nr = block[0].len();
-        kernel.gemm(&xp, w.rows(r0, r0 + nr), &mut block);
+        f(w.rows(r0, r0 + nr), &mut block);
         for o_i in block {
             add_bias(o_i, bias, r0);
         }

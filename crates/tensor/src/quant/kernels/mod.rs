@@ -304,14 +304,7 @@ impl Kernel {
                 "x86_64-i4bf16-amx",
             ],
         ];
-        let dtype = match scheme {
-            QuantScheme::F32 => 0,
-            QuantScheme::F16 => 1,
-            QuantScheme::BF16 => 2,
-            QuantScheme::Int8 { .. } => 3,
-            QuantScheme::Int4 { .. } => 4,
-        };
-        NAMES[self.kind() as usize][dtype]
+        NAMES[self.kind() as usize][dtype_index(scheme)]
     }
 
     /// Name of the code path that runs the decode GEMV (`m <= 8`) of
@@ -416,13 +409,14 @@ impl Kernel {
         } else if m <= super::matmul::FUSED_GEMM_MAX_M && self.fused_gemv(scheme, k) {
             self.decode_name(scheme)
         } else if self.small_gemm(m, k) {
-            match scheme {
-                QuantScheme::F32 => "x86_64-f32-avx2-panel",
-                QuantScheme::F16 => "x86_64-f16f32-avx2-panel",
-                QuantScheme::BF16 => "x86_64-bf16f32-avx2-panel",
-                QuantScheme::Int8 { .. } => "x86_64-i8f32-avx2-panel",
-                QuantScheme::Int4 { .. } => "x86_64-i4f32-avx2-panel",
-            }
+            const PANEL: [&str; 5] = [
+                "x86_64-f32-avx2-panel",
+                "x86_64-f16f32-avx2-panel",
+                "x86_64-bf16f32-avx2-panel",
+                "x86_64-i8f32-avx2-panel",
+                "x86_64-i4f32-avx2-panel",
+            ];
+            PANEL[dtype_index(scheme)]
         } else {
             self.name(scheme)
         }
@@ -578,6 +572,17 @@ impl Kernel {
             #[allow(unreachable_patterns)]
             _ => panic!("tile_gemm: activations packed for another kernel"),
         }
+    }
+}
+
+/// The column of `scheme` in the kernel name tables: f32, f16, bf16, int8, int4.
+fn dtype_index(scheme: QuantScheme) -> usize {
+    match scheme {
+        QuantScheme::F32 => 0,
+        QuantScheme::F16 => 1,
+        QuantScheme::BF16 => 2,
+        QuantScheme::Int8 { .. } => 3,
+        QuantScheme::Int4 { .. } => 4,
     }
 }
 
