@@ -21,7 +21,8 @@
 //! notice when the host has no AMX. Per-channel int8 with AMX-INT8 instead
 //! runs the prefill on 24-bit fixed-point activations
 //! (`kernels/x86_64_amx_int8.rs`, `k % 64 == 0`), checked against the
-//! fixed-point bound of the decode GEMV ([`fixed_tol`]).
+//! fixed-point bound of the decode GEMV ([`fixed_tol`]; 16-bit for the
+//! AVX2 int4 decode).
 
 use avblip_tensor::quant::{
     GEMV_MAX_M, Kernel, KernelKind, QMatrix, QuantScheme, TILE_PANEL, available_kernels, matmul_q_with,
@@ -85,24 +86,34 @@ fn amx_tol(k: usize, p: f64) -> f64 {
     (3.0 * 2f64.powi(-18) + (3 * k + 64) as f64 * 2f64.powi(-24)) * p + 1e-30
 }
 
-/// `QMAX` of `kernels/fixed.rs`: the fixed-point decode GEMV's activation steps.
+/// `QMAX` of `kernels/fixed.rs`: the fixed-point decode GEMV's activation
+/// steps (24-bit, `fx24` in the kernel name).
 const FIXED_QMAX: f64 = ((1 << 23) - 1) as f64;
+/// `QMAX16` of `kernels/fixed.rs`: the AVX2 int4 kernel's 16-bit steps (`fx16`).
+const FIXED_QMAX16: f64 = ((1 << 15) - 1) as f64;
 
-/// Whether `kernel` runs the `m`-row product of `scheme` on fixed-point
-/// activations (`kernels/fixed.rs`; [`Kernel::matmul_name`] tells the path),
-/// whose error bound is its own.
-fn name_fixed_point(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> bool {
+/// The `QMAX` of the fixed-point activations `kernel` runs the `m`-row
+/// product of `scheme` on (`kernels/fixed.rs`; [`Kernel::matmul_name`]
+/// tells the path), whose error bound is its own; `None` elsewhere.
+fn fixed_qmax(kernel: Kernel, scheme: QuantScheme, m: usize, k: usize) -> Option<f64> {
     if m > GEMV_MAX_M && kernel.kind() == KernelKind::Amx {
         // The AMX-INT8 prefill (`x86_64-i8fx24-amx`) takes k % 64 == 0; other k run on the bf16 tiles.
-        return kernel.name(scheme).contains("fx24") && k > 0 && k.is_multiple_of(64);
+        return (kernel.name(scheme).contains("fx24") && k > 0 && k.is_multiple_of(64)).then_some(FIXED_QMAX);
     }
-    kernel.matmul_name(scheme, m, k).contains("fx24")
+    let name = kernel.matmul_name(scheme, m, k);
+    if name.contains("fx24") {
+        Some(FIXED_QMAX)
+    } else if name.contains("fx16") {
+        Some(FIXED_QMAX16)
+    } else {
+        None
+    }
 }
 
-/// The fixed-point error bound: half an activation step (`max|x_i| / QMAX`)
+/// The fixed-point error bound: half an activation step (`max|x_i| / qmax`)
 /// times `Σ_j |w_j|`, plus a few f32 roundings of `P = Σ_j |w_j x_j|`.
-fn fixed_tol(max_x: f64, l1_w: f64, p: f64) -> f64 {
-    0.5 * max_x / FIXED_QMAX * l1_w * (1.0 + 1e-6) + 4.0 * f32::EPSILON as f64 * p + 1e-30
+fn fixed_tol(qmax: f64, max_x: f64, l1_w: f64, p: f64) -> f64 {
+    0.5 * max_x / qmax * l1_w * (1.0 + 1e-6) + 4.0 * f32::EPSILON as f64 * p + 1e-30
 }
 
 #[test]
@@ -145,10 +156,10 @@ fn every_kernel_matches_scalar_twin() {
                         let mut got = vec![f32::NAN; m * n];
                         matmul_q_with(kernel, &x, &q, bias, &mut got, m);
                         let name = kernel.name(scheme);
-                        if name_fixed_point(kernel, scheme, m, k) {
-                            // Activations rounded to 24-bit fixed point per row, exact
-                            // integer sums (`kernels/fixed.rs`): within half a step of
-                            // each activation, times Σ|w|, of the exact f64 product.
+                        if let Some(qmax) = fixed_qmax(kernel, scheme, m, k) {
+                            // Activations rounded to 24- or 16-bit fixed point per row,
+                            // exact integer sums (`kernels/fixed.rs`): within half a step
+                            // of each activation, times Σ|w|, of the exact f64 product.
                             for i in 0..m {
                                 let max = x[i * k..(i + 1) * k].iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
                                 for r in 0..n {
@@ -157,7 +168,7 @@ fn every_kernel_matches_scalar_twin() {
                                             + bias.map_or(0.0, |b| b[r] as f64);
                                     let l1: f64 = (0..k).map(|j| (wf[r * k + j] as f64).abs()).sum();
                                     let p = abs_dot(&wf, &x, k, i, r) + bias.map_or(0.0, |b| b[r].abs() as f64);
-                                    let tol = fixed_tol(max, l1, p);
+                                    let tol = fixed_tol(qmax, max, l1, p);
                                     let a = got[i * n + r] as f64;
                                     assert!(
                                         (a - exact).abs() <= tol,
@@ -366,7 +377,7 @@ fn check_amx_shape(kernel: Kernel, scheme: QuantScheme, (m, n, k): (usize, usize
     matmul_q_with(kernel, &x, &q, bias, &mut got, m);
     let name = kernel.name(scheme);
     // Per-channel int8 with AMX-INT8 runs in fixed point (its own, tighter bound).
-    let fixed = name_fixed_point(kernel, scheme, m, k);
+    let fixed = fixed_qmax(kernel, scheme, m, k);
     let mut worst = 0.0f64;
     for i in 0..m {
         let xi = &x[i * k..(i + 1) * k];
@@ -376,9 +387,9 @@ fn check_amx_shape(kernel: Kernel, scheme: QuantScheme, (m, n, k): (usize, usize
             let exact: f64 = wr.iter().zip(xi).map(|(&w, &x)| w as f64 * x as f64).sum::<f64>() + b;
             let p: f64 = wr.iter().zip(xi).map(|(&w, &x)| (w as f64 * x as f64).abs()).sum::<f64>() + b.abs();
             let err = (got[i * n + r] as f64 - exact).abs();
-            let tol = if fixed {
+            let tol = if let Some(qmax) = fixed {
                 let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
-                fixed_tol(max, wr.iter().map(|&w| (w as f64).abs()).sum(), p)
+                fixed_tol(qmax, max, wr.iter().map(|&w| (w as f64).abs()).sum(), p)
             } else {
                 amx_tol(k, p)
             };

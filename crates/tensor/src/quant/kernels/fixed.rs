@@ -44,6 +44,15 @@
 //! to i16 (`vpmaddwd`: two `i16 · i16` products into an i32, exact). The
 //! sums are the same integers, so its outputs are the twin's too.
 //!
+//! Int4 weights on AVX2 (`x86_64_avx2::gemv_fixed_i4`) take 16-bit fixed
+//! point instead (`QMAX16 = 2¹⁵ − 1`, [`FixedI4::pack_words`]): one word per
+//! activation, so one `vpmaddwd` per 16 weights where two 12-bit words took
+//! two, and the kernel ran at 1.5× the speed. The twin is the same
+//! ([`gemv_i4g`] on that `x_q`), and so is the bound with `QMAX16` for
+//! `QMAX`: `2⁻¹⁶ · max|x| · Σ_j |w[r][j]|`, still far below the int4
+//! weights' own rounding (a step of `max|w| / 7` per group of 32). Its
+//! outputs are its twin's bit for bit, but not the VNNI int4 kernel's.
+//!
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
 
@@ -56,6 +65,9 @@ use crate::quant::format::Rows;
 
 /// Largest `|x_q|`: 24-bit signed fixed point.
 pub(crate) const QMAX: i32 = (1 << 23) - 1;
+/// Largest `|x_q|` of the AVX2 int4 kernel's 16-bit fixed point
+/// ([`FixedI4::pack_words`]).
+pub(crate) const QMAX16: i32 = (1 << 15) - 1;
 /// Bytes per fixed-point value (digit planes per row).
 pub(crate) const DIGITS: usize = 3;
 /// Digit planes are padded with zeros to a multiple of this (one `zmm`).
@@ -162,7 +174,7 @@ pub(crate) enum TileDigits {
 impl FixedX {
     /// Packs `x[m, k]`, or `None` if a value is not finite or `k > MAX_K`.
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
-        let mut p = Self::quantize(x, m, k)?;
+        let mut p = Self::quantize(x, m, k, QMAX)?;
         let kp = p.kp;
         p.digits = take_spare_len(&DIGIT_BUF, m * DIGITS * kp, 0);
         for i in 0..m {
@@ -176,7 +188,7 @@ impl FixedX {
     /// (`x_q = lo + 2¹²·hi`, see the module docs) instead of the byte
     /// digits, or `None` as [`FixedX::pack`].
     pub(crate) fn pack_words(x: &[f32], m: usize, k: usize) -> Option<Self> {
-        let mut p = Self::quantize(x, m, k)?;
+        let mut p = Self::quantize(x, m, k, QMAX)?;
         let kw = p.kw();
         p.words = take_spare_len(&WORD_BUF, m * 2 * kw, 0);
         for i in 0..m {
@@ -201,9 +213,10 @@ impl FixedX {
         self.words[i * 2 * kw..(i + 1) * 2 * kw].split_at(kw)
     }
 
-    /// `x_q` and `s` of every row, without the int8 digit planes (the int4
-    /// packing lays its own out), or `None` as [`FixedX::pack`].
-    fn quantize(x: &[f32], m: usize, k: usize) -> Option<Self> {
+    /// `x_q` (`|x_q| <= qmax`) and `s` of every row, without the int8 digit
+    /// planes (the int4 packing lays its own out), or `None` as
+    /// [`FixedX::pack`].
+    fn quantize(x: &[f32], m: usize, k: usize, qmax: i32) -> Option<Self> {
         let x = &x[..m * k];
         if k > MAX_K || !all_finite(x) {
             return None;
@@ -220,7 +233,7 @@ impl FixedX {
             tiles: None,
         };
         for (i, row) in x.chunks_exact(k.max(1)).enumerate().take(m) {
-            p.scale[i] = quantize_row(row, &mut p.xq[i * k..(i + 1) * k]);
+            p.scale[i] = quantize_row(row, &mut p.xq[i * k..(i + 1) * k], qmax);
         }
         Some(p)
     }
@@ -381,9 +394,10 @@ avx512_twin!(
     fn all_finite(x: &[f32]) -> bool = all_finite_body
 );
 avx512_twin!(
-    /// Rounds `row` to `xq` (24-bit fixed point, see the module docs);
-    /// returns the scale `s`, 0 for an all-zero row (whose `xq` is set to 0).
-    fn quantize_row(row: &[f32], xq: &mut [i32]) -> f64 = quantize_row_body
+    /// Rounds `row` to `xq` (`|x_q| <= qmax`: `QMAX` or `QMAX16`, see the
+    /// module docs); returns the scale `s = max|x| / qmax`, 0 for an
+    /// all-zero row (whose `xq` is set to 0).
+    fn quantize_row(row: &[f32], xq: &mut [i32], qmax: i32) -> f64 = quantize_row_body
 );
 avx512_twin!(
     /// Splits `xq` into the digit planes `d₀, d₁, d₂` (each `kp` bytes) of
@@ -444,13 +458,13 @@ fn all_finite_body(x: &[f32]) -> bool {
 }
 
 #[inline(always)]
-fn quantize_row_body(row: &[f32], xq: &mut [i32]) -> f64 {
+fn quantize_row_body(row: &[f32], xq: &mut [i32], qmax: i32) -> f64 {
     let max = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
     if max == 0.0 {
         xq.fill(0);
         return 0.0; // s = 0, x_q = 0: the outputs are exactly 0.
     }
-    let (inv, lim) = (f64::from(QMAX) / f64::from(max), f64::from(QMAX));
+    let (inv, lim) = (f64::from(qmax) / f64::from(max), f64::from(qmax));
     for (q, &v) in xq.iter_mut().zip(row) {
         // round_ties_even(clamp(y)) (= clamp(round(y)): the bounds are
         // integers), read from the low bits of `y + 1.5 · 2⁵²`, whose
@@ -459,7 +473,7 @@ fn quantize_row_body(row: &[f32], xq: &mut [i32]) -> f64 {
         let t = (f64::from(v) * inv).clamp(-lim, lim) + MAGIC;
         *q = t.to_bits() as u32 as i32;
     }
-    f64::from(max) / f64::from(QMAX)
+    f64::from(max) / f64::from(qmax)
 }
 
 #[inline(always)]
@@ -531,6 +545,8 @@ pub(crate) struct FixedI4 {
     steps: usize,
     /// Per row, [`DIGITS`] planes of `128 · padded_steps` bytes.
     planes: Vec<u8>,
+    /// Per row, `x_q` as `k` words ([`FixedI4::pack_words`]); empty otherwise.
+    words: Vec<i16>,
     /// Per row, `4 · padded_steps` block corrections `8 · Σ x_q`.
     corr: Vec<i32>,
 }
@@ -538,17 +554,21 @@ pub(crate) struct FixedI4 {
 impl FixedI4 {
     /// Packs `x[m, k]` (`k % 32 == 0`), or `None` as [`FixedX::pack`].
     pub(crate) fn pack(x: &[f32], m: usize, k: usize) -> Option<Self> {
-        let fx = if k.is_multiple_of(32) { FixedX::quantize(x, m, k)? } else { return None };
+        let fx = if k.is_multiple_of(32) { FixedX::quantize(x, m, k, QMAX)? } else { return None };
         Some(Self::with_corrections(fx, true))
     }
 
     /// Packs `x[m, k]` (`k % 32 == 0`) for the AVX2 kernel
-    /// (`x86_64_avx2::gemv_fixed_i4`): the word planes of
-    /// [`FixedX::pack_words`] in weight order, no digit planes, and the
-    /// same block corrections; `None` as [`FixedX::pack`].
+    /// (`x86_64_avx2::gemv_fixed_i4`) in 16-bit fixed point (`|x_q| <=
+    /// QMAX16`, see the module docs): `x_q` as one word per activation in
+    /// weight order ([`FixedI4::words`]), no digit planes, and the block
+    /// corrections; `None` as [`FixedX::pack`].
     pub(crate) fn pack_words(x: &[f32], m: usize, k: usize) -> Option<Self> {
-        let fx = if k.is_multiple_of(32) { FixedX::pack_words(x, m, k)? } else { return None };
-        Some(Self::with_corrections(fx, false))
+        let fx = if k.is_multiple_of(32) { FixedX::quantize(x, m, k, QMAX16)? } else { return None };
+        let mut p = Self::with_corrections(fx, false);
+        // |x_q| <= QMAX16: every value fits an i16.
+        p.words = p.x.xq.iter().map(|&q| q as i16).collect();
+        Some(p)
     }
 
     /// The block corrections of `fx`'s rows and, if `digit_planes`, the
@@ -582,7 +602,7 @@ impl FixedI4 {
                 }
             }
         }
-        FixedI4 { x: fx, steps, planes, corr }
+        FixedI4 { x: fx, steps, planes, words: Vec::new(), corr }
     }
 
     /// The fixed-point rows (scales, `x_q`).
@@ -600,6 +620,16 @@ impl FixedI4 {
     pub(crate) fn planes(&self, i: usize) -> &[u8] {
         let n = DIGITS * 128 * self.steps.next_multiple_of(2);
         &self.planes[i * n..(i + 1) * n]
+    }
+
+    /// Row `i`'s `x_q` as `k` words ([`FixedI4::pack_words`]).
+    ///
+    /// # Panics
+    /// If the rows were packed without them.
+    pub(crate) fn words(&self, i: usize) -> &[i16] {
+        let k = self.x.k;
+        assert_eq!(self.words.len(), self.x.m * k, "FixedI4: no words (see pack_words)");
+        &self.words[i * k..(i + 1) * k]
     }
 
     /// Row `i`'s block corrections (`4 · padded_steps`).
@@ -906,15 +936,19 @@ mod tests {
         }
     }
 
-    /// The int4 (group 32) fixed-point kernel gives its twin's outputs bit
-    /// for bit (k with partial 128-weight steps), and the twin stays within
-    /// the fixed-point bound of the exact product (plus f64 rounding).
+    /// The int4 (group 32) fixed-point kernels give their twin's outputs
+    /// bit for bit (k with partial 128-weight steps), on their own packing
+    /// (24-bit digit planes on VNNI, 16-bit words on AVX2), and the twin
+    /// stays within each packing's fixed-point bound of the exact product
+    /// (plus f64 rounding).
     #[test]
     fn int4_kernel_is_bit_identical_to_twin() {
         let kernels: Vec<Kernel> = available_kernels().into_iter().filter_map(Kernel::new).collect();
         let scheme = QuantScheme::Int4 { group: 32 };
         let mut rng = Rng(0x1417);
         let mut cases = 0;
+        type Pack = fn(&[f32], usize, usize) -> Option<FixedI4>;
+        let packings: [(Pack, i32, &str); 2] = [(FixedI4::pack, QMAX, "fx24"), (FixedI4::pack_words, QMAX16, "fx16")];
         for k in [32usize, 64, 96, 128, 160, 384, 2560, 2592] {
             for n in [1usize, 3, 17, 35] {
                 let w = rng.vec(n * k);
@@ -922,40 +956,41 @@ mod tests {
                 let wf = q.to_f32();
                 for m in 1..=3 {
                     let x = activations(&mut rng, m, k);
-                    let xp = FixedI4::pack(&x, m, k).unwrap();
-                    let want = outputs(m, n, |o| gemv_i4g(&xp, q.rows(0, n), o));
-                    for i in 0..m {
-                        let xi = &x[i * k..(i + 1) * k];
-                        let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
-                        for r in 0..n {
-                            let wr = &wf[r * k..(r + 1) * k];
-                            let exact: f64 = wr.iter().zip(xi).map(|(&a, &b)| a as f64 * b as f64).sum();
-                            let l1: f64 = wr.iter().map(|&a| (a as f64).abs()).sum();
-                            let p: f64 = wr.iter().zip(xi).map(|(&a, &b)| (a as f64 * b as f64).abs()).sum();
-                            let tol = 0.5 * max / QMAX as f64 * l1 * (1.0 + 1e-6) + p * 2f64.powi(-23) + 1e-30;
-                            let err = (want[i][r] as f64 - exact).abs();
-                            assert!(err <= tol, "twin m={m} n={n} k={k} [{i},{r}]: err {err:e} > {tol:e}");
+                    for (pack, qmax, bits) in packings {
+                        let xp = pack(&x, m, k).unwrap();
+                        let want = outputs(m, n, |o| gemv_i4g(&xp, q.rows(0, n), o));
+                        for i in 0..m {
+                            let xi = &x[i * k..(i + 1) * k];
+                            let max = xi.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+                            for r in 0..n {
+                                let wr = &wf[r * k..(r + 1) * k];
+                                let exact: f64 = wr.iter().zip(xi).map(|(&a, &b)| a as f64 * b as f64).sum();
+                                let l1: f64 = wr.iter().map(|&a| (a as f64).abs()).sum();
+                                let p: f64 = wr.iter().zip(xi).map(|(&a, &b)| (a as f64 * b as f64).abs()).sum();
+                                let tol = 0.5 * max / qmax as f64 * l1 * (1.0 + 1e-6) + p * 2f64.powi(-23) + 1e-30;
+                                let err = (want[i][r] as f64 - exact).abs();
+                                assert!(err <= tol, "{bits} twin m={m} n={n} k={k} [{i},{r}]: err {err:e} > {tol:e}");
+                            }
                         }
-                    }
-                    for kernel in &kernels {
-                        let name = kernel.decode_name(scheme);
-                        if !name.contains("fx24") {
-                            continue;
+                        for kernel in &kernels {
+                            let name = kernel.decode_name(scheme);
+                            if !name.contains(bits) {
+                                continue;
+                            }
+                            // The kernel's own packing where it takes the rows, else its
+                            // layout (the kernels run any m).
+                            let own = kernel.pack_gemv_x(scheme, &x, m, k);
+                            assert_eq!(own.is_some(), m <= MAX_M_I4, "{name} m={m}");
+                            let xk = own.unwrap_or_else(|| Packed::I4(pack(&x, m, k).unwrap()));
+                            let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
+                            assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
+                            cases += 1;
                         }
-                        // The kernel's own packing where it takes the rows, else its
-                        // layout (VNNI digit planes or AVX2 words; the kernels run any m).
-                        let own = kernel.pack_gemv_x(scheme, &x, m, k);
-                        assert_eq!(own.is_some(), m <= MAX_M_I4, "{name} m={m}");
-                        let pack = if name.contains("avx2") { FixedI4::pack_words } else { FixedI4::pack };
-                        let xk = own.unwrap_or_else(|| Packed::I4(pack(&x, m, k).unwrap()));
-                        let got = outputs(m, n, |o| kernel.gemv_fixed(&xk, q.rows(0, n), o));
-                        assert_same_bits(&got, &want, &format!("{name} m={m} n={n} k={k}"));
-                        cases += 1;
                     }
                 }
             }
         }
-        let fixed = kernels.iter().any(|k| k.decode_name(scheme).contains("fx24"));
+        let fixed = kernels.iter().any(|k| k.decode_name(scheme).contains("fx"));
         eprintln!("int4 fixed-point GEMV: {cases} kernel cases");
         assert_eq!(cases > 0, fixed);
     }
@@ -979,9 +1014,9 @@ mod tests {
         let random = activations(&mut rng, 1, 1000);
         for r in [&row[..], &random[..], &[0.0f32; 5][..]] {
             let mut got = vec![0i32; r.len()];
-            let s = quantize_row(r, &mut got);
+            let s = quantize_row(r, &mut got, QMAX);
             let mut plain = vec![0i32; r.len()];
-            assert_eq!(quantize_row_body(r, &mut plain), s);
+            assert_eq!(quantize_row_body(r, &mut plain, QMAX), s);
             if r.iter().all(|&v| v == 0.0) {
                 assert_eq!((s, &got), (0.0, &vec![0; r.len()]));
                 continue;

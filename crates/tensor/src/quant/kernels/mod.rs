@@ -20,9 +20,11 @@
 //!   are bit-identical to the scalar twin `fixed::gemv_i8`, and within
 //!   `2⁻²⁴ · max|x| · Σ|w|` of the f32 product. Int4 with group 32 runs
 //!   one row that way on VNNI (`fixed::gemv_i4g` is its twin). With AVX2
-//!   only, one row of int8 or of int4-g32 runs on the same integers as
-//!   12-bit words (`vpmaddwd`, `x86_64-i8fx24-avx2`, `x86_64-i4fx24-avx2`),
-//!   so their decode is bit-identical across all of these kernels.
+//!   only, one row of int8 runs on the same integers as 12-bit words
+//!   (`vpmaddwd`, `x86_64-i8fx24-avx2`), so int8 decode is bit-identical
+//!   across all of these kernels; one row of int4-g32 runs on 16-bit fixed
+//!   point (`x86_64-i4fx16-avx2`, one word per activation), bit-identical
+//!   to the same twin on that packing, within `2⁻¹⁶ · max|x| · Σ|w|`.
 //! * With AVX2 but not AVX-512, products of 9 to 512 rows (the Q-former,
 //!   prompts) run the kernel's own GEMM on activation panels
 //!   (`Kernel::small_gemm`, `PanelX`), bit-identical to the twin
@@ -323,7 +325,7 @@ impl Kernel {
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx2(_), QuantScheme::Int8 { group: 0 }) => "x86_64-i8fx24-avx2",
             #[cfg(target_arch = "x86_64")]
-            (Inner::Avx2(_), QuantScheme::Int4 { group: 32 }) => "x86_64-i4fx24-avx2",
+            (Inner::Avx2(_), QuantScheme::Int4 { group: 32 }) => "x86_64-i4fx16-avx2",
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx512(isa), QuantScheme::Int4 { group: 32 }) if isa.has_vnni() => "x86_64-i4fx24-avx512vnni",
             #[cfg(target_arch = "x86_64")]

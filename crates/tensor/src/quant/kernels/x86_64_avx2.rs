@@ -14,10 +14,11 @@
 //! as 16-row panels, weights broadcast from their rows, 6 × 16 outputs per
 //! tile.
 //!
-//! One activation row of per-channel int8 or int4-g32 (decode) runs on the
-//! 24-bit fixed point of `fixed.rs` instead, as two 12-bit words per value
-//! multiplied by `vpmaddwd` ([`gemv_fixed`], [`gemv_fixed_i4`]): exact
-//! integer sums, so the twins' bits.
+//! One activation row of per-channel int8 (decode) runs on the 24-bit fixed
+//! point of `fixed.rs` instead, as two 12-bit words per value multiplied by
+//! `vpmaddwd` ([`gemv_fixed`]); one row of int4-g32 on 16-bit fixed point,
+//! one word per value ([`gemv_fixed_i4`]): exact integer sums, so the
+//! twins' bits.
 //!
 //! Every function with `#[target_feature]` is reached only through
 //! [`Avx2Isa`], whose constructor checks those features.
@@ -1173,17 +1174,16 @@ pub(super) fn gemv_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mu
 }
 
 /// `Σ u · x_q` over one int4 block (32 weights, 16 bytes at `w`) as 8
-/// lanes of 4 products each (`u = q + 8`, the stored nibble), wrapping
-/// i32: the low nibbles (weights 0..16) against words `j..j + 16`, the
-/// high ones against `j + 16..j + 32`, each word plane by `vpmaddwd`, then
-/// `lo + 2¹²·hi` per lane (`|·| < 4 · 15 · 2²³`, so exact).
+/// lanes of 4 products each (`u = q + 8`, the stored nibble), exact i32
+/// (`|·| ≤ 4 · 15 · 2¹⁵`): the low nibbles (weights 0..16) against words
+/// `j..j + 16`, the high ones against `j + 16..j + 32`, one `vpmaddwd` each.
 ///
 /// # Safety
-/// `w..w+16` readable, `lo..lo+32` and `hi..hi+32` readable; features present.
+/// `w..w+16` and `x..x+32` readable; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn i4_block_words(w: *const u8, lo: *const i16, hi: *const i16) -> __m256i {
-    // SAFETY: the caller guarantees the 16 weight bytes and 32 words of each plane.
+unsafe fn i4_block_words(w: *const u8, x: *const i16) -> __m256i {
+    // SAFETY: the caller guarantees the 16 weight bytes and 32 words.
     unsafe {
         // Bytes 0..8 zero-extended to words in the low half, 8..16 in the
         // high half: one in-lane shuffle of the block broadcast to both
@@ -1195,15 +1195,10 @@ unsafe fn i4_block_words(w: *const u8, lo: *const i16, hi: *const i16) -> __m256
         );
         let v = _mm256_shuffle_epi8(_mm256_broadcastsi128_si256(_mm_loadu_si128(w.cast())), widen);
         let (u0, u1) = (_mm256_and_si256(v, _mm256_set1_epi16(0xF)), _mm256_srli_epi16::<4>(v));
-        let l = _mm256_add_epi32(
-            _mm256_madd_epi16(u0, _mm256_loadu_si256(lo.cast())),
-            _mm256_madd_epi16(u1, _mm256_loadu_si256(lo.add(16).cast())),
-        );
-        let h = _mm256_add_epi32(
-            _mm256_madd_epi16(u0, _mm256_loadu_si256(hi.cast())),
-            _mm256_madd_epi16(u1, _mm256_loadu_si256(hi.add(16).cast())),
-        );
-        _mm256_add_epi32(l, _mm256_slli_epi32::<12>(h))
+        _mm256_add_epi32(
+            _mm256_madd_epi16(u0, _mm256_loadu_si256(x.cast())),
+            _mm256_madd_epi16(u1, _mm256_loadu_si256(x.add(16).cast())),
+        )
     }
 }
 
@@ -1217,13 +1212,7 @@ unsafe fn i4_block_words(w: *const u8, lo: *const i16, hi: *const i16) -> __m256
 /// present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn block_quads<const FULL: bool>(
-    lo: *const i16,
-    hi: *const i16,
-    w: *const u8,
-    b0: usize,
-    nbi: usize,
-) -> [__m256i; 2] {
+unsafe fn block_quads<const FULL: bool>(x: *const i16, w: *const u8, b0: usize, nbi: usize) -> [__m256i; 2] {
     // No closures: they would not inherit the target features (as closures
     // they ran at 8.6 against 14.9 Gweights/s).
     let mut c = [_mm256_setzero_si256(); 8];
@@ -1231,7 +1220,7 @@ unsafe fn block_quads<const FULL: bool>(
         if FULL || bi < nbi {
             let b = b0 + bi;
             // SAFETY: block b of the row and its words (the contract).
-            *c = unsafe { i4_block_words(w.add(16 * b), lo.add(32 * b), hi.add(32 * b)) };
+            *c = unsafe { i4_block_words(w.add(16 * b), x.add(32 * b)) };
         }
     }
     let mut quads = [_mm256_setzero_si256(); 2];
@@ -1254,18 +1243,10 @@ unsafe fn block_quads<const FULL: bool>(
 /// temporary harness: 10.4 against 14.9 Gweights/s).
 ///
 /// # Safety
-/// The row and its scales readable; the word planes `lo`, `hi` hold `k`
-/// words each; `corr` holds `k/32` rounded up to 8 values; `k % 32 == 0`;
-/// features present.
+/// The row and its scales readable; `x` holds `k` words; `corr` holds
+/// `k/32` rounded up to 8 values; `k % 32 == 0`; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
-unsafe fn dot_row_i4g_words(
-    lo: *const i16,
-    hi: *const i16,
-    corr: *const i32,
-    k: usize,
-    w: *const u8,
-    s: *const u16,
-) -> [f64; 8] {
+unsafe fn dot_row_i4g_words(x: *const i16, corr: *const i32, k: usize, w: *const u8, s: *const u16) -> [f64; 8] {
     let nb = k / 32;
     let (mut a0, mut a1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
     let mut b0 = 0;
@@ -1277,9 +1258,8 @@ unsafe fn dot_row_i4g_words(
             _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(I4_PF_ROWS * k / 2 + 16 * b0 + line).cast());
         }
         // SAFETY: blocks b0..b0 + nbi of the row and their words (the contract).
-        let [u0, u1] = unsafe {
-            if nbi == 8 { block_quads::<true>(lo, hi, w, b0, 8) } else { block_quads::<false>(lo, hi, w, b0, nbi) }
-        };
+        let [u0, u1] =
+            unsafe { if nbi == 8 { block_quads::<true>(x, w, b0, 8) } else { block_quads::<false>(x, w, b0, nbi) } };
         let sum =
             _mm256_add_epi32(_mm256_permute2x128_si256::<0x20>(u0, u1), _mm256_permute2x128_si256::<0x31>(u0, u1));
         // SAFETY: corr holds nb rounded up to 8 values.
@@ -1310,9 +1290,9 @@ unsafe fn dot_row_i4g_words(
     acc
 }
 
-/// Int4 (group 32) decode GEMV on fixed-point activations
-/// (`x86_64-i4fx24-avx2`), bit-identical to the scalar twin
-/// `fixed::gemv_i4g` (and to the VNNI kernel). `xp` must come from
+/// Int4 (group 32) decode GEMV on 16-bit fixed-point activations
+/// (`x86_64-i4fx16-avx2`), bit-identical to the scalar twin
+/// `fixed::gemv_i4g` on the same packing. `xp` must come from
 /// [`FixedI4::pack_words`].
 ///
 /// # Panics
@@ -1324,13 +1304,13 @@ pub(super) fn gemv_fixed_i4(_isa: Avx2Isa, xp: &FixedI4, w: Rows<'_>, out: &mut 
     super::check_fixed_shapes(out, xp.x().m(), k, w);
     let nb = k / 32;
     for (i, o) in out.iter_mut().enumerate() {
-        let ((lo, hi), corr) = (xp.x().words(i), xp.corr(i));
-        assert!(lo.len() >= k && corr.len() >= nb.next_multiple_of(8), "gemv_fixed_i4: packing");
+        let (x, corr) = (xp.words(i), xp.corr(i));
+        assert!(x.len() >= k && corr.len() >= nb.next_multiple_of(8), "gemv_fixed_i4: packing");
         for (r, v) in o.iter_mut().enumerate() {
             let (row, sc) = (q[r * k / 2..].as_ptr(), s[r * nb..].as_ptr());
             // SAFETY: `check_rows` passed, so row r < n has its k/2 bytes and
             // k/32 scales; the planes and corrections were asserted.
-            let acc = unsafe { dot_row_i4g_words(lo.as_ptr(), hi.as_ptr(), corr.as_ptr(), k, row, sc) };
+            let acc = unsafe { dot_row_i4g_words(x.as_ptr(), corr.as_ptr(), k, row, sc) };
             *v = xp.finish(i, acc);
         }
     }
