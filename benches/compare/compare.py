@@ -219,7 +219,16 @@ def worker_triad(args) -> dict:
         t0 = time.perf_counter()
         torch.add(b, c, alpha=s, out=a)
         best = min(best, time.perf_counter() - t0)
-    return {"triad_gb_s": 3 * 4 * n / best / 1e9, "array_mb": 4 * n / 1e6, "threads": torch.get_num_threads()}
+    # A decode GEMV only reads its weights: the read-only stream (a sum over
+    # one array) is its own roofline, which the triad's write stream can exceed.
+    c.sum()
+    read = float("inf")
+    for _ in range(20):
+        t0 = time.perf_counter()
+        c.sum()
+        read = min(read, time.perf_counter() - t0)
+    return {"triad_gb_s": 3 * 4 * n / best / 1e9, "read_gb_s": 4 * n / read / 1e9, "array_mb": 4 * n / 1e6,
+            "threads": torch.get_num_threads()}
 
 
 def worker_torch(args, dtype_name: str) -> dict:
@@ -350,7 +359,7 @@ def print_tables(args, results: dict, triad: dict) -> None:
     P = args.prompt_tokens
     K = args.beams
     greedy = 1 if 1 in K else K[0]
-    tri = triad.get("triad_gb_s")
+    tri, rd = triad.get("triad_gb_s"), triad.get("read_gb_s")
     print()
     print(f"OPT shape {args.shape} (random weights, seed {SEED}), batch 1, {args.threads} threads, "
           f"{args.new_tokens} new tokens; host {platform.node()}, {os.cpu_count()} CPUs, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
@@ -358,10 +367,13 @@ def print_tables(args, results: dict, triad: dict) -> None:
           f"{args.threads} threads, best of 20, before and after the engines: "
           f"{fmt(triad.get('start_gb_s'), '.1f')} and {fmt(triad.get('end_gb_s'), '.1f')} GB/s): "
           f"{fmt(tri, '.1f')} GB/s, the better one, is the roofline of % triad")
+    print(f"Read-only stream (c.sum(), one {triad.get('array_mb', 0):.0f} MB array, best of 20, before and after: "
+          f"{fmt(triad.get('read_start_gb_s'), '.1f')} and {fmt(triad.get('read_end_gb_s'), '.1f')} GB/s): "
+          f"{fmt(rd, '.1f')} GB/s, the better one, is the roofline of % read (decode only reads its weights)")
     print(f"Shared, noisy machine (+-10-20 %, other jobs running; load average at start {args.loadavg}): "
           f"compare engines only within this one run. OMP_WAIT_POLICY={args.omp_wait_policy}.")
     print()
-    cols = ["engine", "load s"] + [f"prefill-{n} s" for n in P] + ["decode tok/s", "decode GB/s", "% triad"]
+    cols = ["engine", "load s"] + [f"prefill-{n} s" for n in P] + ["decode tok/s", "decode GB/s", "% triad", "% read"]
     cols += [f"e2e {P[0]}+{args.new_tokens} greedy s" if k == 1 else f"{k}-beam s" for k in K]
     cols += [f"{k}-beam/greedy" for k in K if k != greedy] + ["peak RSS GiB"]
     rows = []
@@ -372,7 +384,8 @@ def print_tables(args, results: dict, triad: dict) -> None:
         gbs = r["weight_bytes_per_token"] * r["decode_tok_s"] / 1e9
         r["decode_gb_s"] = gbs
         row = [eng, fmt(r["load_s"], ".2f")] + [fmt(r["prefill_s"].get(str(n)), ".3f") for n in P]
-        row += [fmt(r["decode_tok_s"], ".2f"), fmt(gbs, ".1f"), fmt(100 * gbs / tri if tri else None, ".0f")]
+        row += [fmt(r["decode_tok_s"], ".2f"), fmt(gbs, ".1f"), fmt(100 * gbs / tri if tri else None, ".0f"),
+                fmt(100 * gbs / rd if rd else None, ".0f")]
         row += [fmt(r["beams_s"].get(str(k)), ".2f") for k in K]
         row += [fmt(r["beams_s"][str(k)] / r["beams_s"][str(greedy)], ".2f") for k in K if k != greedy]
         row += [fmt(r["peak_rss_bytes"] / 2**30, ".2f")]
@@ -499,7 +512,9 @@ def main() -> int:
     end = last_json(out)
     log(f"triad at the end {end['triad_gb_s']:.1f} GB/s")
     triad = dict(triad, start_gb_s=triad["triad_gb_s"], end_gb_s=end["triad_gb_s"],
-                 triad_gb_s=max(triad["triad_gb_s"], end["triad_gb_s"]))
+                 triad_gb_s=max(triad["triad_gb_s"], end["triad_gb_s"]),
+                 read_start_gb_s=triad["read_gb_s"], read_end_gb_s=end["read_gb_s"],
+                 read_gb_s=max(triad["read_gb_s"], end["read_gb_s"]))
     print_tables(args, results, triad)
     if args.json:
         meta = {"shape": args.shape, "threads": args.threads, "prompt_tokens": args.prompt_tokens,
