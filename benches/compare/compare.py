@@ -132,6 +132,27 @@ def paths(args) -> dict[str, Path]:
             "avblip-int4": base / "avblip-int4-g32"}
 
 
+def engine_dir(args, eng: str) -> Path:
+    """The model directory engine `eng` loads."""
+    p = paths(args)
+    if eng in ("torch-f32", "torch-bf16") or (eng.startswith("avblip") and AVBLIP_QUANT[eng] is None):
+        return p["hf"]
+    return p[eng]
+
+
+def read_into_cache(d: Path) -> tuple[float, int]:
+    """Reads every file under d once, so that an engine's load is timed from the page cache
+    (the earlier engines' models can have pushed it out; the disk's speed is not the engine's).
+    Returns (seconds, bytes)."""
+    t0, n = time.perf_counter(), 0
+    for f in sorted(d.rglob("*")):
+        if f.is_file():
+            with open(f, "rb", buffering=0) as fh:
+                while chunk := fh.read(16 << 20):
+                    n += len(chunk)
+    return time.perf_counter() - t0, n
+
+
 def worker_build(args) -> dict:
     """Random OPTForCausalLM (fixed seed, std 0.02) saved with save_pretrained (safetensors)."""
     import torch
@@ -494,7 +515,9 @@ def main() -> int:
     log(f"triad {triad['triad_gb_s']:.1f} GB/s")
     results: dict[str, dict] = {}
     for eng in engines:
-        log(f"measuring {eng}")
+        cache_s, cache_bytes = read_into_cache(engine_dir(args, eng))
+        log(f"measuring {eng} (its model files read into the page cache first: {cache_bytes / 1e9:.2f} GB "
+            f"in {cache_s:.1f} s)")
         t0 = time.perf_counter()
         try:
             if eng.startswith("avblip"):
@@ -503,6 +526,7 @@ def main() -> int:
                 out, _, rss = run_child(worker_cmd(args, eng), env=env)
                 results[eng] = last_json(out)
                 results[eng]["peak_rss_bytes"] = rss
+            results[eng].update(cache_read_s=cache_s, cache_read_bytes=cache_bytes)
         except Exception as e:  # one engine failing still prints the others
             results[eng] = {"error": str(e)}
         log(f"{eng} done in {time.perf_counter() - t0:.1f} s: {json.dumps(results[eng])}")
