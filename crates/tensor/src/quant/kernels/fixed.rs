@@ -47,11 +47,12 @@
 //! Int4 weights on AVX2 (`x86_64_avx2::gemv_fixed_i4`) take 16-bit fixed
 //! point instead (`QMAX16 = 2¹⁵ − 1`, [`FixedI4::pack_words`]): one word per
 //! activation, so one `vpmaddwd` per 16 weights where two 12-bit words took
-//! two, and the kernel ran at 1.5× the speed. The twin is the same
-//! ([`gemv_i4g`] on that `x_q`), and so is the bound with `QMAX16` for
-//! `QMAX`: `2⁻¹⁶ · max|x| · Σ_j |w[r][j]|`, still far below the int4
-//! weights' own rounding (a step of `max|w| / 7` per group of 32). Its
-//! outputs are its twin's bit for bit, but not the VNNI int4 kernel's.
+//! two: about 1.35× the speed (Zen 2, one thread, 2560², 17.8–18.5 against
+//! 13.3–13.5 G weights/s). The twin is the same ([`gemv_i4g`] on that
+//! `x_q`), and so is the bound with `QMAX16` for `QMAX`: `2⁻¹⁶ · max|x| ·
+//! Σ_j |w[r][j]|`, still far below the int4 weights' own rounding (a step
+//! of `max|w| / 8` per group of 32). Its outputs are its twin's bit for
+//! bit, but not the VNNI int4 kernel's.
 //!
 //! Rows with a NaN or infinity are not packed ([`FixedX::pack`] returns
 //! `None`): the caller then runs the f32 kernel, which propagates them.
