@@ -1232,6 +1232,43 @@ unsafe fn block_quads<const FULL: bool>(x: *const i16, w: *const u8, b0: usize, 
     quads
 }
 
+/// `a[h] = fma(D, s, a[h])` for the 8 blocks `b0..b0 + 8` of one step of
+/// [`dot_row_i4g_words`]: their exact sums `D = Σ u · x_q − corr` from the
+/// halves `u` of [`block_quads`], to f64, times their f16 scales; blocks
+/// from `b0 + nbi` on have scale 0 and `D` 0.
+///
+/// # Safety
+/// `corr` holds `b0 + 8` values; scales `b0..b0 + nbi` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn scale_blocks(
+    [u0, u1]: [__m256i; 2],
+    corr: *const i32,
+    s: *const u16,
+    b0: usize,
+    nbi: usize,
+    a: &mut [__m256d; 2],
+) {
+    let sum = _mm256_add_epi32(_mm256_permute2x128_si256::<0x20>(u0, u1), _mm256_permute2x128_si256::<0x31>(u0, u1));
+    // SAFETY: corr holds b0 + 8 values (the contract).
+    let d = _mm256_sub_epi32(sum, unsafe { _mm256_loadu_si256(corr.add(b0).cast()) });
+    let sv = if nbi == 8 {
+        // SAFETY: scales b0..b0 + 8 (the contract).
+        unsafe { _mm_loadu_si128(s.add(b0).cast()) }
+    } else {
+        // SAFETY: scales b0..b0 + nbi; missing blocks get scale 0 and D 0 (corr is 0 past nb).
+        let buf = unsafe { pad::<u16, 8>(s.add(b0), nbi) };
+        // SAFETY: 16 bytes of a stack buffer.
+        unsafe { _mm_loadu_si128(buf.as_ptr().cast()) }
+    };
+    let sf = _mm256_cvtph_ps(sv);
+    let (s0, s1) = (_mm256_cvtps_pd(_mm256_castps256_ps128(sf)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(sf)));
+    let (d0, d1) =
+        (_mm256_cvtepi32_pd(_mm256_castsi256_si128(d)), _mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(d)));
+    a[0] = _mm256_fmadd_pd(d0, s0, a[0]);
+    a[1] = _mm256_fmadd_pd(d1, s1, a[1]);
+}
+
 /// One weight row of [`gemv_fixed_i4`] (`k/2` bytes at `w`, `k/32` scales
 /// at `s`): the eight f64 partial sums `acc[b % 8] = fma(D_b, s_b,
 /// acc[b % 8])` of the twin `fixed::gemv_i4g`, eight blocks at a time:
@@ -1248,7 +1285,13 @@ unsafe fn block_quads<const FULL: bool>(x: *const i16, w: *const u8, b0: usize, 
 #[target_feature(enable = "avx2,fma,f16c")]
 unsafe fn dot_row_i4g_words(x: *const i16, corr: *const i32, k: usize, w: *const u8, s: *const u16) -> [f64; 8] {
     let nb = k / 32;
-    let (mut a0, mut a1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+    let mut a = [_mm256_setzero_pd(); 2];
+    // Each step's block sums are scaled one step later, so that the long
+    // chain from the products to the f64 FMAs overlaps the next step's
+    // products (Zen 2, one thread, 2560² in L3: 18.0–18.9 against
+    // 13.3–17.6 G weights/s, six alternating rounds). The same FMAs in the
+    // same order, so the same bits.
+    let mut prev: Option<(usize, [__m256i; 2])> = None;
     let mut b0 = 0;
     while b0 < nb {
         let nbi = (nb - b0).min(8);
@@ -1258,29 +1301,20 @@ unsafe fn dot_row_i4g_words(x: *const i16, corr: *const i32, k: usize, w: *const
             _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(I4_PF_ROWS * k / 2 + 16 * b0 + line).cast());
         }
         // SAFETY: blocks b0..b0 + nbi of the row and their words (the contract).
-        let [u0, u1] =
+        let q =
             unsafe { if nbi == 8 { block_quads::<true>(x, w, b0, 8) } else { block_quads::<false>(x, w, b0, nbi) } };
-        let sum =
-            _mm256_add_epi32(_mm256_permute2x128_si256::<0x20>(u0, u1), _mm256_permute2x128_si256::<0x31>(u0, u1));
-        // SAFETY: corr holds nb rounded up to 8 values.
-        let d = _mm256_sub_epi32(sum, unsafe { _mm256_loadu_si256(corr.add(b0).cast()) });
-        let sv = if nbi == 8 {
-            // SAFETY: scales b0..b0 + 8 <= nb.
-            unsafe { _mm_loadu_si128(s.add(b0).cast()) }
-        } else {
-            // SAFETY: scales b0..nb; missing blocks get scale 0 and D 0 (corr is 0 past nb).
-            let buf = unsafe { pad::<u16, 8>(s.add(b0), nbi) };
-            // SAFETY: 16 bytes of a stack buffer.
-            unsafe { _mm_loadu_si128(buf.as_ptr().cast()) }
-        };
-        let sf = _mm256_cvtph_ps(sv);
-        let (s0, s1) = (_mm256_cvtps_pd(_mm256_castps256_ps128(sf)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(sf)));
-        let (d0, d1) =
-            (_mm256_cvtepi32_pd(_mm256_castsi256_si128(d)), _mm256_cvtepi32_pd(_mm256_extracti128_si256::<1>(d)));
-        a0 = _mm256_fmadd_pd(d0, s0, a0);
-        a1 = _mm256_fmadd_pd(d1, s1, a1);
+        if let Some((pb, pq)) = prev {
+            // SAFETY: step pb < nb was read above; corr and the scales per the contract.
+            unsafe { scale_blocks(pq, corr, s, pb, (nb - pb).min(8), &mut a) };
+        }
+        prev = Some((b0, q));
         b0 += 8;
     }
+    if let Some((pb, pq)) = prev {
+        // SAFETY: as above.
+        unsafe { scale_blocks(pq, corr, s, pb, (nb - pb).min(8), &mut a) };
+    }
+    let [a0, a1] = a;
     let mut acc = [0.0f64; 8];
     // SAFETY: `acc` has room for 8 f64.
     unsafe {
