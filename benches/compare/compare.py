@@ -329,8 +329,7 @@ def worker_ct2(args) -> dict:
 
 
 def run_avblip(args, eng: str) -> dict:
-    p = paths(args)
-    d = p["hf"] if AVBLIP_QUANT[eng] is None else p[eng]
+    d = engine_dir(args, eng)
     env = thread_env(args.threads, args.omp_wait_policy)
     base = [args.avblip, "--threads", str(args.threads)]
     res: dict = {"prefill_s": {}, "beams_s": {}, "beam_tokens": {}}

@@ -1291,7 +1291,7 @@ unsafe fn dot_row_i4g_words(x: *const i16, corr: *const i32, k: usize, w: *const
     // products (Zen 2, one thread, 2560² in L3: 18.0–18.9 against
     // 13.3–17.6 G weights/s, six alternating rounds). The same FMAs in the
     // same order, so the same bits.
-    let mut prev: Option<(usize, [__m256i; 2])> = None;
+    let mut prev: Option<(usize, usize, [__m256i; 2])> = None;
     let mut b0 = 0;
     while b0 < nb {
         let nbi = (nb - b0).min(8);
@@ -1303,16 +1303,16 @@ unsafe fn dot_row_i4g_words(x: *const i16, corr: *const i32, k: usize, w: *const
         // SAFETY: blocks b0..b0 + nbi of the row and their words (the contract).
         let q =
             unsafe { if nbi == 8 { block_quads::<true>(x, w, b0, 8) } else { block_quads::<false>(x, w, b0, nbi) } };
-        if let Some((pb, pq)) = prev {
+        if let Some((pb, pn, pq)) = prev {
             // SAFETY: step pb < nb was read above; corr and the scales per the contract.
-            unsafe { scale_blocks(pq, corr, s, pb, (nb - pb).min(8), &mut a) };
+            unsafe { scale_blocks(pq, corr, s, pb, pn, &mut a) };
         }
-        prev = Some((b0, q));
+        prev = Some((b0, nbi, q));
         b0 += 8;
     }
-    if let Some((pb, pq)) = prev {
+    if let Some((pb, pn, pq)) = prev {
         // SAFETY: as above.
-        unsafe { scale_blocks(pq, corr, s, pb, (nb - pb).min(8), &mut a) };
+        unsafe { scale_blocks(pq, corr, s, pb, pn, &mut a) };
     }
     let [a0, a1] = a;
     let mut acc = [0.0f64; 8];
