@@ -19,7 +19,9 @@
 //!   broadcast against the panels ([`small_gemm_products`],
 //!   `kernels/x86_64_avx2.rs`): no weight is transposed or packed, and f32
 //!   weights are read in place. The Q-former's products, and OPT prompts
-//!   (`fc2`, `k = 10240`, up to 204 rows).
+//!   (`fc2`, `k = 10240`, up to 204 rows). Per-channel int8 packs `x` as
+//!   16-bit fixed-point pair panels instead (`x86_64-i8fx16-avx2-panel`, up
+//!   to 2²² activations: `fc2` up to 409 rows), exact integer sums.
 //! * **Prefill** (`m > GEMV_MAX_M`): each task dequantizes a panel of
 //!   [`GEMM_PANEL`] weight rows to f32 (no copy for f32 weights) and calls
 //!   faer's sequential GEMM for its `m × GEMM_PANEL` output block.
@@ -106,7 +108,7 @@ pub fn matmul_q_with(kernel: Kernel, x: &[f32], w: &QMatrix<'_>, bias: Option<&[
     {
         return;
     }
-    if kernel.small_gemm(m, k) {
+    if kernel.small_gemm_q(w.scheme(), m, k) {
         return small_gemm_products(kernel, x, m, &mut [QProduct { w, bias, out }]);
     }
     let xt = kernel.pack_tile_x(w.scheme(), x, m, k);
@@ -182,14 +184,14 @@ pub fn matmul_q_shared_with(kernel: Kernel, x: &[f32], m: usize, products: &mut 
         assert_eq!(p.w.k(), k, "matmul_q_shared: matrices with k = {k} and {}", p.w.k());
     }
     let same = m > 0 && k > 0 && products.iter().all(|p| p.w.scheme() == scheme);
-    if same && (m <= GEMV_MAX_M || dense(kernel, scheme, m, k) || kernel.small_gemm(m, k)) {
+    if same && (m <= GEMV_MAX_M || dense(kernel, scheme, m, k) || kernel.small_gemm_q(scheme, m, k)) {
         for p in products.iter() {
             check_shapes(x, p.w, p.bias, p.out, m);
         }
         if m <= GEMV_MAX_M {
             return gemv_products(kernel, x, m, k, products);
         }
-        if kernel.small_gemm(m, k) {
+        if kernel.small_gemm_q(scheme, m, k) {
             return small_gemm_products(kernel, x, m, products);
         }
         if gemv_dense_products(kernel, x, m, k, products) {
@@ -290,7 +292,11 @@ const SMALL_GEMM_PANEL: usize = 96;
 /// pass over the column blocks of all products, [`SMALL_GEMM_PANEL`]
 /// channels each.
 fn small_gemm_products(kernel: Kernel, x: &[f32], m: usize, products: &mut [QProduct<'_, '_>]) {
-    let xp = PanelX::pack(&kernel, x, m, products[0].w.k());
+    let (scheme, k) = (products[0].w.scheme(), products[0].w.k());
+    if let Some(xp) = kernel.pack_gemm_fixed(scheme, x, m, k) {
+        return product_pass(products, m, |_, _| SMALL_GEMM_PANEL, |w, block| kernel.gemm_fixed(&xp, w, block));
+    }
+    let xp = PanelX::pack(&kernel, x, m, k);
     product_pass(products, m, |_, _| SMALL_GEMM_PANEL, |w, block| kernel.gemm(&xp, w, block));
 }
 

@@ -118,6 +118,15 @@ pub(crate) const MAX_M_AVX2: usize = 1;
 /// multiple of this (16 i16 lanes, one `ymm`).
 pub(crate) const WORD_PAD: usize = 16;
 
+/// Activation rows per panel of [`FixedX::pack_pair_panels`].
+pub(crate) const PAIR_PANEL: usize = 16;
+/// Word pairs per chunk of the AVX2 int8 GEMM on [`FixedX::pack_pair_panels`]
+/// (`x86_64_avx2::gemm_fixed`), after which its i32 lanes are added into
+/// f64: each lane takes one `vpmaddwd` pair per step, `|q₀·x₀ + q₁·x₁| ≤ 2 ·
+/// 128 · QMAX16 = 8 388 352`, and 256 of them (`2 147 418 112`) stay below
+/// 2³¹.
+pub(crate) const PAIR_CHUNK: usize = 256;
+
 /// `m` activation rows as 24-bit fixed point, for [`gemv_i8`] and the VNNI
 /// kernel. See the module docs.
 pub(crate) struct FixedX {
@@ -197,6 +206,47 @@ impl FixedX {
             split_words(&p.xq[i * k..(i + 1) * k], lo, hi);
         }
         Some(p)
+    }
+
+    /// Packs `x[m, k]` as 16-bit fixed point (`QMAX16`, the bound `2⁻¹⁶ ·
+    /// max|x| · Σ|w|` of the module docs) for the AVX2 int8 GEMM of prompts
+    /// (`x86_64_avx2::gemm_fixed`): panels of [`PAIR_PANEL`] rows, in each
+    /// panel the words `2t, 2t + 1` of its 16 rows side by side, `[t][row][2]`
+    /// ([`FixedX::pair_panel`]), so that one `vpmaddwd` of a broadcast weight
+    /// pair gives 8 rows two products each. Rows past `m` and the word past
+    /// an odd `k` are 0. `None` as [`FixedX::pack`].
+    pub(crate) fn pack_pair_panels(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        let mut p = Self::quantize(x, m, k, QMAX16)?;
+        let k2 = k.div_ceil(2);
+        p.words = take_spare_len(&WORD_BUF, m.div_ceil(PAIR_PANEL) * PAIR_PANEL * 2 * k2, 0);
+        let xq = &p.xq;
+        // |x_q| <= QMAX16: every value fits an i16.
+        let at = |i: usize, j: usize| if i < m && j < k { xq[i * k + j] as i16 } else { 0 };
+        for (q, panel) in p.words.chunks_exact_mut(PAIR_PANEL * 2 * k2).enumerate() {
+            for (t, step) in panel.chunks_exact_mut(PAIR_PANEL * 2).enumerate() {
+                for (l, pair) in step.chunks_exact_mut(2).enumerate() {
+                    let i = PAIR_PANEL * q + l;
+                    pair[0] = at(i, 2 * t);
+                    pair[1] = at(i, 2 * t + 1);
+                }
+            }
+        }
+        Some(p)
+    }
+
+    /// Word pairs per row of [`FixedX::pack_pair_panels`]: `⌈k / 2⌉`.
+    pub(crate) fn pairs(&self) -> usize {
+        self.k.div_ceil(2)
+    }
+
+    /// Panel `q` of [`FixedX::pack_pair_panels`]: `32 · pairs` words.
+    ///
+    /// # Panics
+    /// If the rows were packed otherwise, or `q` is past the last panel.
+    pub(crate) fn pair_panel(&self, q: usize) -> &[i16] {
+        let len = PAIR_PANEL * 2 * self.pairs();
+        assert_eq!(self.words.len(), self.m.div_ceil(PAIR_PANEL) * len, "FixedX: no pair panels");
+        &self.words[q * len..(q + 1) * len]
     }
 
     /// Padded row length of a word plane (a multiple of [`WORD_PAD`]).

@@ -28,7 +28,10 @@
 //! * With AVX2 but not AVX-512, products of 9 to 512 rows (the Q-former,
 //!   prompts) run the kernel's own GEMM on activation panels
 //!   (`Kernel::small_gemm`, `PanelX`), bit-identical to the twin
-//!   `scalar::gemm_dot`; elsewhere they run dequant + faer (or tiles).
+//!   `scalar::gemm_dot`; per-channel int8 there runs on 16-bit fixed-point
+//!   pair panels instead (`Kernel::fixed_gemm`, `x86_64-i8fx16-avx2-panel`),
+//!   bit-identical to `fixed::gemv_i8` on that packing; elsewhere they run
+//!   dequant + faer (or tiles).
 //! * [`selected_kernel`] picks one kernel at first use and keeps it in a
 //!   `OnceLock`: the best available (`amx → avx512 → avx2 → scalar`), or the
 //!   one named by `AVBLIP_KERNEL=scalar|avx2|avx512|amx`. A forced kernel that is
@@ -163,6 +166,13 @@ pub(crate) const SMALL_GEMM_MAX_M: usize = 512;
 /// / 53, 128 80 / 64, 200 70 / 66 (2.05 M activations), 256 52 / 69, 300
 /// 60 / 78, 512 28 / 78.
 pub(crate) const SMALL_GEMM_MAX_MK: usize = 1 << 21;
+
+/// [`SMALL_GEMM_MAX_MK`] for the 16-bit fixed-point GEMM
+/// ([`Kernel::fixed_gemm`]): twice the activations in the same 8 MB. Zen 3,
+/// 2 threads, int8 300 × 2560 × 10240 (`fc2` of a 300-token prompt; a
+/// temporary harness, two alternating rounds): 89–90 G multiply-adds/s
+/// median against 74–75 on dequant + faer.
+pub(crate) const FIXED_GEMM_MAX_MK: usize = 1 << 22;
 
 /// Environment variable that forces a kernel: `scalar`, `avx2`, `avx512` or `amx`.
 pub const KERNEL_ENV: &str = "AVBLIP_KERNEL";
@@ -410,7 +420,10 @@ impl Kernel {
             self.gemv_name(scheme, m, k)
         } else if m <= super::matmul::FUSED_GEMM_MAX_M && self.fused_gemv(scheme, k) {
             self.decode_name(scheme)
-        } else if self.small_gemm(m, k) {
+        } else if self.small_gemm_q(scheme, m, k) {
+            if self.fixed_gemm(scheme) {
+                return "x86_64-i8fx16-avx2-panel";
+            }
             const PANEL: [&str; 5] = [
                 "x86_64-f32-avx2-panel",
                 "x86_64-f16f32-avx2-panel",
@@ -516,6 +529,17 @@ impl Kernel {
         false
     }
 
+    /// Whether the products of `scheme` with `m` rows of `k` run on this
+    /// kernel's own GEMM: [`Kernel::small_gemm`], or, on 16-bit fixed point
+    /// ([`Kernel::fixed_gemm`]), up to [`SMALL_GEMM_MAX_M`] rows and
+    /// [`FIXED_GEMM_MAX_MK`] activations.
+    pub(crate) fn small_gemm_q(&self, scheme: QuantScheme, m: usize, k: usize) -> bool {
+        self.small_gemm(m, k)
+            || (self.fixed_gemm(scheme)
+                && (crate::quant::GEMV_MAX_M + 1..=SMALL_GEMM_MAX_M).contains(&m)
+                && m * k <= FIXED_GEMM_MAX_MK)
+    }
+
     /// `out[i][r] = dot(x_i, W[r])` for the rows in `w` (no bias) and every
     /// activation row packed in `xp`, where [`Kernel::small_gemm`] holds.
     ///
@@ -526,6 +550,46 @@ impl Kernel {
             #[cfg(target_arch = "x86_64")]
             Inner::Avx2(isa) => x86_64_avx2::gemm(isa, xp, w, out),
             _ => panic!("gemm: {} has no small-m GEMM", self.kind().name()),
+        }
+    }
+
+    /// Whether the products of `scheme` that [`Kernel::gemm`] runs
+    /// ([`Kernel::small_gemm`]) run on 16-bit fixed-point activations instead
+    /// ([`Kernel::pack_gemm_fixed`], [`Kernel::gemm_fixed`]): per-channel int8
+    /// with AVX2 (`x86_64-i8fx16-avx2-panel`).
+    pub(crate) fn fixed_gemm(&self, scheme: QuantScheme) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if let Inner::Avx2(_) = self.inner {
+            return scheme == QuantScheme::Int8 { group: 0 };
+        }
+        let _ = scheme;
+        false
+    }
+
+    /// Packs `x[m, k]` as the 16-bit fixed-point pair panels of
+    /// [`Kernel::gemm_fixed`] where this kernel runs the product that way
+    /// ([`Kernel::fixed_gemm`] and [`Kernel::small_gemm`]); `None` otherwise,
+    /// or when a value is not finite (then [`Kernel::gemm`] runs it, which
+    /// propagates NaN and infinity).
+    pub(crate) fn pack_gemm_fixed(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::FixedX> {
+        if !self.fixed_gemm(scheme) || !self.small_gemm_q(scheme, m, k) {
+            return None;
+        }
+        fixed::FixedX::pack_pair_panels(x, m, k)
+    }
+
+    /// `out[i][r] = dot(x_i, W[r])` (no bias) for the rows in `w` and every
+    /// activation row packed in `xp` by [`Kernel::pack_gemm_fixed`]:
+    /// bit-identical to `fixed::gemv_i8` on the same packing.
+    ///
+    /// # Panics
+    /// If this kernel has no such GEMM, `w` is not per-channel int8, or the
+    /// shapes disagree.
+    pub(crate) fn gemm_fixed(&self, xp: &fixed::FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+        match self.inner {
+            #[cfg(target_arch = "x86_64")]
+            Inner::Avx2(isa) => x86_64_avx2::gemm_fixed(isa, xp, w, out),
+            _ => panic!("gemm_fixed: {} has no fixed-point GEMM", self.kind().name()),
         }
     }
 
@@ -734,6 +798,66 @@ mod tests {
             }
         }
         eprintln!("{cases} small-GEMM cases");
+    }
+
+    /// Every kernel with a fixed-point GEMM of prompts (AVX2, per-channel
+    /// int8 on 16-bit pair panels) gives the bits of its twin
+    /// `fixed::gemv_i8` on the same packing: row tails of the 16-row panels,
+    /// every tile width, odd `k`, several i32 chunks per row, and a row at
+    /// the i32 bound (every activation and weight at its largest magnitude,
+    /// so a longer [`fixed::PAIR_CHUNK`] overflows).
+    #[test]
+    fn fixed_gemm_is_bit_identical_to_twin() {
+        use crate::quant::format::QMatrix;
+        let scheme = QuantScheme::Int8 { group: 0 };
+        let mut vec = values(0x94d0_49bb_1331_11eb);
+        let kernels: Vec<Kernel> =
+            available_kernels().into_iter().filter_map(Kernel::new).filter(|k| k.fixed_gemm(scheme)).collect();
+        if kernels.is_empty() {
+            eprintln!("no fixed-point GEMM on this host: skipped");
+            return;
+        }
+        let mut cases = 0;
+        for k in [1usize, 2, 7, 64, 513, 1024, 1537] {
+            for n in [1usize, 5, 6, 7, 13, 64] {
+                for m in [1usize, 9, 15, 16, 17, 33] {
+                    let extreme = k == 1537 && n == 7 && m == 17;
+                    let (wv, x) = if extreme {
+                        // Signs alternate per weight row; every |x_q| = QMAX16, |q| = 127.
+                        let wv = (0..n * k).map(|i| if (i / k) % 2 == 0 { 1.0 } else { -1.0 }).collect();
+                        let x = (0..m * k).map(|i| if i % 2 == 0 { 3.0 } else { 3.0 - 1e-7 * i as f32 }).collect();
+                        (wv, x)
+                    } else {
+                        (vec(n * k), vec(m * k))
+                    };
+                    let q = QMatrix::quantize(&wv, n, k, scheme).unwrap();
+                    let xp = fixed::FixedX::pack_pair_panels(&x, m, k).unwrap();
+                    let run = |f: &dyn Fn(&mut [&mut [f32]])| {
+                        let mut o = vec![f32::NAN; m * n];
+                        f(&mut o.chunks_mut(n).collect::<Vec<_>>());
+                        o
+                    };
+                    let want = run(&|o| fixed::gemv_i8(&xp, q.rows(0, n), o));
+                    if extreme {
+                        // The twin's exact sums: ±127 · Σ x_q, and x_q = ±QMAX16 at the row maximum.
+                        assert!(want.iter().all(|v| v.abs() > 0.99 * 3.0 * k as f32), "extreme case: {want:?}");
+                    }
+                    for kernel in &kernels {
+                        let got = run(&|o| kernel.gemm_fixed(&xp, q.rows(0, n), o));
+                        let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(
+                            same,
+                            "{} m={m} n={n} k={k}: {:?} vs {:?}",
+                            kernel.matmul_name(scheme, 9, k),
+                            &got[..n.min(4)],
+                            &want[..n.min(4)]
+                        );
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        eprintln!("{cases} fixed-point GEMM cases");
     }
 
     /// The f32 GEMV of several activation rows (beams; int8 passes its

@@ -12,7 +12,8 @@
 //! Prompts and the Q-former (9 to 512 activation rows, up to 2²¹
 //! activations) run a GEMM of their own ([`gemm`]): activations packed once
 //! as 16-row panels, weights broadcast from their rows, 6 × 16 outputs per
-//! tile.
+//! tile. Per-channel int8 runs the same tiles on 16-bit fixed point
+//! ([`gemm_fixed`]: pair panels, `vpmaddwd`, exact integer sums).
 //!
 //! One activation row of per-channel int8 (decode) runs on the 24-bit fixed
 //! point of `fixed.rs` instead, as two 12-bit words per value multiplied by
@@ -1001,6 +1002,179 @@ pub(super) fn gemm(isa: Avx2Isa, xp: &PanelX, w: Rows<'_>, out: &mut [&mut [f32]
         j0 += nw;
     }
     super::give_back(&GEMM_W, buf);
+}
+
+/// Weight rows per tile of [`gemm_fixed`]: 6 rows × 2 vectors of 8
+/// activation rows = 12 i32 accumulators, with the 2 activation vectors, the
+/// broadcast weight pair and one product, the 16 `ymm` registers.
+const FGW: usize = 6;
+
+/// `Σ_p q_j[p] · x_q[i][p]` (exact, as f64) for `NW` int8 weight rows
+/// widened to i16 (`w[j]`, `2 · pairs` words each, zero past `k`) and the
+/// 16 activation rows of one pair panel (`xt`, [`FixedX::pack_pair_panels`]):
+/// per step `t`, each weight pair `q_j[2t..2t + 2]` broadcast as one i32
+/// against the two vectors of 8 rows' words `2t, 2t + 1`, one `vpmaddwd`
+/// and one `vpaddd` each. The i32 lanes go to f64 every
+/// [`PAIR_CHUNK`](super::fixed::PAIR_CHUNK) steps, below overflow. Every
+/// fourth step prefetches a line of `pf` (the next tile's int8 weights)
+/// into L1, as [`gemm_tile`] does.
+///
+/// # Safety
+/// `xt..+32 · pairs` and each `w[j]..+2 · pairs` readable; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn gemm_fixed_tile<const NW: usize>(
+    xt: *const i16,
+    w: [*const i16; NW],
+    pairs: usize,
+    pf: &[u8],
+) -> [[f64; 16]; NW] {
+    let mut tot = [[0.0f64; 16]; NW];
+    let mut t0 = 0;
+    while t0 < pairs {
+        let t1 = (t0 + super::fixed::PAIR_CHUNK).min(pairs);
+        let mut acc = [[_mm256_setzero_si256(); 2]; NW];
+        let mut step = |t: usize| {
+            // SAFETY: t < pairs: inside the panel and every weight row.
+            unsafe {
+                let x0 = _mm256_loadu_si256(xt.add(32 * t).cast());
+                let x1 = _mm256_loadu_si256(xt.add(32 * t + 16).cast());
+                for j in 0..NW {
+                    let b = _mm256_set1_epi32(w[j].add(2 * t).cast::<i32>().read_unaligned());
+                    acc[j][0] = _mm256_add_epi32(acc[j][0], _mm256_madd_epi16(b, x0));
+                    acc[j][1] = _mm256_add_epi32(acc[j][1], _mm256_madd_epi16(b, x1));
+                }
+            }
+        };
+        // Four steps per iteration (the loop's own uops are not free next to
+        // 8–12 `vpmaddwd` and as many `vpaddd` per step), one prefetch.
+        let mut t = t0;
+        while t + 4 <= t1 {
+            step(t);
+            step(t + 1);
+            step(t + 2);
+            step(t + 3);
+            if 16 * t < pf.len() {
+                _mm_prefetch::<_MM_HINT_T0>(pf.as_ptr().wrapping_add(16 * t).cast());
+            }
+            t += 4;
+        }
+        while t < t1 {
+            step(t);
+            t += 1;
+        }
+        for (tj, aj) in tot.iter_mut().zip(&acc) {
+            for (h, &a) in aj.iter().enumerate() {
+                let mut v = [0i32; 8];
+                // SAFETY: 8 writable i32.
+                unsafe { _mm256_storeu_si256(v.as_mut_ptr().cast(), a) };
+                for (t, v) in tj[8 * h..8 * h + 8].iter_mut().zip(v) {
+                    *t += f64::from(v);
+                }
+            }
+        }
+        t0 = t1;
+    }
+    tot
+}
+
+/// Widens int8 weight rows (`q`, rows of `k`) to i16 rows of `kw` words,
+/// zeros past `k`.
+#[target_feature(enable = "avx2,fma,f16c")]
+fn widen_rows(q: &[i8], k: usize, kw: usize, dst: &mut [i16]) {
+    for (row, d) in q.chunks_exact(k).zip(dst.chunks_exact_mut(kw)) {
+        for (d, &v) in d.iter_mut().zip(row) {
+            *d = i16::from(v);
+        }
+        d[k..].fill(0);
+    }
+}
+
+thread_local! {
+    /// Per-thread buffer of [`gemm_fixed`]'s widened weight tile.
+    static GEMM_W16: core::cell::RefCell<Vec<Vec<i16>>> = const { core::cell::RefCell::new(Vec::new()) };
+}
+
+/// Per-channel int8 GEMM of prompts on 16-bit fixed-point activations
+/// (`x86_64-i8fx16-avx2-panel`): `out[i][r] = xp.finish(i, Σ_p q[r][p] ·
+/// x_q[i][p], s[r])` for the pair panels in `xp`
+/// ([`FixedX::pack_pair_panels`]), tiles of [`FGW`] weight rows (widened to
+/// i16 once per tile) × 16 activation rows. Exact integer sums, so bit for
+/// bit the twin `fixed::gemv_i8` on the same `x_q`, for any blocking or
+/// thread count. `vpmaddwd` does 16 multiply-adds where an FMA does 8, and
+/// Zen 3 issues two of them per cycle, but each needs a `vpaddd` too: in a
+/// register-only loop there, 12 `vpmaddwd` + 12 `vpaddd` ran 1.3 `vpmaddwd`
+/// per cycle (53–60 G multiply-adds/s on one core) against 42–45 for FMAs.
+/// The GEMM reaches that: int8, a temporary harness, alternating, one thread
+/// 64 × 2560² 52–55 against 39–41 on f32 panels; two threads, 64 × 2560²
+/// best 96–103 against 80–84, 300 × 2560² 96–103 against 82–84.
+///
+/// # Panics
+/// If `w` is not per-channel int8, `xp` has no pair panels or another
+/// number of rows than `out`, or as [`gemm`].
+pub(super) fn gemm_fixed(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let Rows::I8(q, s) = w else { panic!("gemm_fixed: per-channel int8 weights only") };
+    let (m, k) = (xp.m(), xp.k());
+    let n = super::check_fixed_shapes(out, m, k, w);
+    if m == 0 || k == 0 || n == 0 {
+        return;
+    }
+    let pairs = xp.pairs();
+    let kw = 2 * pairs;
+    let mut buf = super::take_spare_len(&GEMM_W16, FGW * kw, 0);
+    let mut j0 = 0;
+    while j0 < n {
+        let nw = FGW.min(n - j0);
+        // SAFETY: `isa` proves the features.
+        unsafe { widen_rows(&q[j0 * k..(j0 + nw) * k], k, kw, &mut buf[..nw * kw]) };
+        let pf = next_tile_bytes(w, k, j0 + nw, n);
+        for p in 0..m.div_ceil(super::fixed::PAIR_PANEL) {
+            let xt = xp.pair_panel(p).as_ptr();
+            // SAFETY: `isa` proves the features; the panel holds 32 · pairs
+            // words, each widened row kw = 2 · pairs.
+            let tot = unsafe {
+                match nw {
+                    6 => gemm_fixed_into::<6>(isa, xt, &buf, kw, pairs, pf),
+                    5 => gemm_fixed_into::<5>(isa, xt, &buf, kw, pairs, pf),
+                    4 => gemm_fixed_into::<4>(isa, xt, &buf, kw, pairs, pf),
+                    3 => gemm_fixed_into::<3>(isa, xt, &buf, kw, pairs, pf),
+                    2 => gemm_fixed_into::<2>(isa, xt, &buf, kw, pairs, pf),
+                    _ => gemm_fixed_into::<1>(isa, xt, &buf, kw, pairs, pf),
+                }
+            };
+            let rows = (m - 16 * p).min(16);
+            for (j, t) in tot.iter().take(nw).enumerate() {
+                for (l, &d) in t[..rows].iter().enumerate() {
+                    // |d| < 2⁵³: an exact integer.
+                    out[16 * p + l][j0 + j] = xp.finish(16 * p + l, d as i64, s[j0 + j]);
+                }
+            }
+        }
+        j0 += nw;
+    }
+    super::give_back(&GEMM_W16, buf);
+}
+
+/// [`gemm_fixed_tile`] for the first `NW` widened rows of `buf` (stride
+/// `kw`), as an array of [`FGW`] (the rows past `NW` zero).
+///
+/// # Safety
+/// `xt..+32 · pairs` readable, `buf` at least `NW · kw` words with `kw >=
+/// 2 · pairs`; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn gemm_fixed_into<const NW: usize>(
+    _isa: Avx2Isa,
+    xt: *const i16,
+    buf: &[i16],
+    kw: usize,
+    pairs: usize,
+    pf: &[u8],
+) -> [[f64; 16]; FGW] {
+    assert!(buf.len() >= NW * kw && kw >= 2 * pairs && NW <= FGW);
+    let wp: [*const i16; NW] = core::array::from_fn(|j| buf[j * kw..].as_ptr());
+    // SAFETY: the caller's panel; rows of kw >= 2 · pairs words (asserted).
+    let t = unsafe { gemm_fixed_tile::<NW>(xt, wp, pairs, pf) };
+    core::array::from_fn(|j| if j < NW { t[j] } else { [0.0; 16] })
 }
 
 /// Weight rows per block of [`dot_rows_words`]: 4 rows × 2 words = 8
