@@ -114,6 +114,11 @@ pub(crate) const MAX_K: usize = 1 << 16;
 /// Most activation rows the AVX2 kernel runs on 12-bit words
 /// ([`FixedX::pack_words`]); more go to the f32 GEMV.
 pub(crate) const MAX_M_AVX2: usize = 1;
+/// Most activation rows the AVX2 kernel runs on 16-bit words
+/// ([`FixedX::pack_words16`], `x86_64-i8fx16-avx2`): from 2 rows (beams) up
+/// to every decode GEMV, where the f32 GEMV's two FMAs per 16 weights and
+/// row become one `vpmaddwd` and one `vpaddd`.
+pub(crate) const MAX_M_AVX2_W16: usize = 8;
 /// Words per row of [`FixedX::pack_words`] are padded with zeros to a
 /// multiple of this (16 i16 lanes, one `ymm`).
 pub(crate) const WORD_PAD: usize = 16;
@@ -232,6 +237,34 @@ impl FixedX {
             }
         }
         Some(p)
+    }
+
+    /// Packs `x[m, k]` as 16-bit fixed point (`QMAX16`) for the AVX2 int8
+    /// GEMV of several rows (`x86_64_avx2::gemv_fixed_w16`): one word per
+    /// activation, each row `k` rounded up to [`WORD_PAD`] words, zeros past
+    /// `k` ([`FixedX::words16`]). `None` as [`FixedX::pack`].
+    pub(crate) fn pack_words16(x: &[f32], m: usize, k: usize) -> Option<Self> {
+        let mut p = Self::quantize(x, m, k, QMAX16)?;
+        let kw = p.kw();
+        p.words = take_spare_len(&WORD_BUF, m * kw, 0);
+        for (row, xq) in p.words.chunks_exact_mut(kw).zip(p.xq.chunks_exact(k.max(1))) {
+            // |x_q| <= QMAX16: every value fits an i16.
+            for (d, &q) in row.iter_mut().zip(xq) {
+                *d = q as i16;
+            }
+            row[k..].fill(0);
+        }
+        Some(p)
+    }
+
+    /// Row `i`'s words of [`FixedX::pack_words16`], `kw` of them.
+    ///
+    /// # Panics
+    /// If the rows were packed otherwise.
+    pub(crate) fn words16(&self, i: usize) -> &[i16] {
+        let kw = self.kw();
+        assert_eq!(self.words.len(), self.m * kw, "FixedX: no 16-bit words (see pack_words16)");
+        &self.words[i * kw..(i + 1) * kw]
     }
 
     /// Word pairs per row of [`FixedX::pack_pair_panels`]: `⌈k / 2⌉`.
@@ -568,6 +601,8 @@ const MAGIC: f64 = 6_755_399_441_055_744.0;
 pub(crate) enum Packed {
     /// Per-channel int8.
     I8(FixedX),
+    /// Per-channel int8 on 16-bit words ([`FixedX::pack_words16`]: AVX2, beams).
+    I8W16(FixedX),
     /// Int4 with group 32.
     I4(FixedI4),
 }
@@ -862,6 +897,11 @@ mod tests {
                         // send m <= max_m_vnni(k) (VNNI), MAX_M_TILES or MAX_M_AVX2.
                         let (max_m, min_fused) = fixed_rows(kernel, k);
                         let packed = kernel.pack_gemv_x(scheme, &x, m, k);
+                        if name.contains("avx2") && m > MAX_M_AVX2 {
+                            // Beams take 16-bit words (`avx2_words16_bit_identical_to_twin`).
+                            assert!(matches!(packed, Some(Packed::I8W16(_))), "{name} m={m}: 16-bit words");
+                            continue;
+                        }
                         assert_eq!(packed.is_some(), m <= max_m, "{name} m={m}");
                         assert_eq!(
                             matches!(&packed, Some(Packed::I8(p)) if p.tile_digits().is_some()),
@@ -882,6 +922,55 @@ mod tests {
         let fixed: Vec<_> = kernels.iter().map(|k| k.decode_name(scheme)).filter(|n| n.contains("fx24")).collect();
         eprintln!("fixed-point GEMV: {cases} kernel cases ({fixed:?} on this host)");
         assert_eq!(cases > 0, !fixed.is_empty());
+    }
+
+    /// The AVX2 GEMV of 2..=8 rows on 16-bit words (`x86_64-i8fx16-avx2`)
+    /// gives its twin's bits (`gemv_i8` on the same packing): tails (`k %
+    /// 16`), passes of 4 rows and the rest, odd weight rows, several i32
+    /// chunks, and rows at the i32 bound (every weight ±127, every
+    /// activation at its row's maximum, so a longer chunk overflows).
+    #[test]
+    fn avx2_words16_bit_identical_to_twin() {
+        let scheme = QuantScheme::Int8 { group: 0 };
+        let kernels: Vec<Kernel> = available_kernels()
+            .into_iter()
+            .filter_map(Kernel::new)
+            .filter(|k| k.gemv_name(scheme, 2, 64) == "x86_64-i8fx16-avx2")
+            .collect();
+        if kernels.is_empty() {
+            eprintln!("no 16-bit AVX2 GEMV on this host: skipped");
+            return;
+        }
+        let mut rng = Rng(0x3c6e_f372_fe94_f82b);
+        let mut cases = 0;
+        for k in [1usize, 15, 16, 17, 100, 2565, 8195] {
+            for n in [1usize, 2, 3, 37] {
+                for m in 2..=MAX_M_AVX2_W16 {
+                    let extreme = k == 8195 && n == 3;
+                    let (w, x) = if extreme {
+                        let w = (0..n * k).map(|i| if (i / k) % 2 == 0 { 1.0 } else { -1.0 }).collect();
+                        (w, (0..m * k).map(|i| if (i / k) % 2 == 0 { 2.5 } else { -2.5 }).collect())
+                    } else {
+                        (rng.vec(n * k), activations(&mut rng, m, k))
+                    };
+                    let q = QMatrix::quantize(&w, n, k, scheme).unwrap();
+                    let twin = FixedX::pack_words16(&x, m, k).expect("finite");
+                    let want = outputs(m, n, |o| gemv_i8(&twin, q.rows(0, n), o));
+                    if extreme {
+                        let full = k as f32 * 2.5;
+                        assert!((want[0][0].abs() - full).abs() <= 1e-5 * full, "extreme: {}", want[0][0]);
+                    }
+                    for kernel in &kernels {
+                        let packed = kernel.pack_gemv_x(scheme, &x, m, k).expect("packed");
+                        assert!(matches!(packed, Packed::I8W16(_)), "m={m}: 16-bit words");
+                        let got = outputs(m, n, |o| kernel.gemv_fixed(&packed, q.rows(0, n), o));
+                        assert_same_bits(&got, &want, &format!("x86_64-i8fx16-avx2 m={m} n={n} k={k}"));
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        eprintln!("16-bit AVX2 GEMV: {cases} cases");
     }
 
     /// At the longest rows (`MAX_K`), with every weight ±127 and every
@@ -1126,7 +1215,8 @@ mod tests {
         let p = FixedX::pack(&[0.0f32; 64], 1, 64).unwrap();
         assert!(p.planes(0).iter().all(|&b| b == 0) && p.finish(0, p.combine(0, [0; DIGITS]), 3.0) == 0.0);
         // The scalar kernel never packs; AVX2 packs one row of per-channel
-        // int8 (as words), VNNI more; none packs other int8 or float schemes.
+        // int8 as 12-bit words and up to 8 as 16-bit ones, VNNI more; none
+        // packs other int8 or float schemes.
         for kind in available_kernels() {
             let kernel = Kernel::new(kind).unwrap();
             let x = [0.25f32; 128];
@@ -1136,7 +1226,8 @@ mod tests {
             }
             if kind == KernelKind::Avx2 {
                 assert!(matches!(int8(1), Some(Packed::I8(p)) if p.words(0).0.len() == 64));
-                assert!(int8(2).is_none());
+                assert!(matches!(int8(2), Some(Packed::I8W16(p)) if p.words16(1).len() == 64));
+                assert!(int8(MAX_M_AVX2_W16 + 1).is_none());
             }
             assert!(kernel.pack_gemv_x(QuantScheme::Int8 { group: 64 }, &x, 1, 64).is_none());
             assert!(kernel.pack_gemv_x(QuantScheme::F32, &x, 1, 64).is_none());

@@ -21,7 +21,8 @@
 //!   `2⁻²⁴ · max|x| · Σ|w|` of the f32 product. Int4 with group 32 runs
 //!   one row that way on VNNI (`fixed::gemv_i4g` is its twin). With AVX2
 //!   only, one row of int8 runs on the same integers as 12-bit words
-//!   (`vpmaddwd`, `x86_64-i8fx24-avx2`), so int8 decode is bit-identical
+//!   (`vpmaddwd`, `x86_64-i8fx24-avx2`; beams, 2–8 rows, on 16-bit words,
+//!   `x86_64-i8fx16-avx2`), so greedy int8 decode is bit-identical
 //!   across all of these kernels; one row of int4-g32 runs on 16-bit fixed
 //!   point (`x86_64-i4fx16-avx2`, one word per activation), bit-identical
 //!   to the same twin on that packing, within `2⁻¹⁶ · max|x| · Σ|w|`.
@@ -350,14 +351,15 @@ impl Kernel {
     /// `k` finite values: `None` on the f32 GEMV ([`Kernel::gemv`]), else in
     /// fixed point, `Some(true)` with the digits laid out as tiles
     /// ([`fixed::TileDigits`]: AMX-INT8 for 2..=8 rows, VNNI's fused digits
-    /// for 3..=5). With AVX2 only, `Some(false)` (12-bit word planes) for up
-    /// to [`fixed::MAX_M_AVX2`] rows of per-channel int8 and
-    /// [`fixed::MAX_M_I4`] of int4-g32.
+    /// for 3..=5). With AVX2 only, `Some(false)`: for per-channel int8 12-bit
+    /// word planes up to [`fixed::MAX_M_AVX2`] rows and 16-bit words from
+    /// there to [`fixed::MAX_M_AVX2_W16`] (beams), and [`fixed::MAX_M_I4`]
+    /// rows of int4-g32.
     fn fixed_plan(&self, scheme: QuantScheme, m: usize, k: usize) -> Option<bool> {
         #[cfg(target_arch = "x86_64")]
         if let Inner::Avx2(_) = self.inner {
             let rows = match scheme {
-                QuantScheme::Int8 { group: 0 } => fixed::MAX_M_AVX2,
+                QuantScheme::Int8 { group: 0 } => fixed::MAX_M_AVX2_W16,
                 QuantScheme::Int4 { group: 32 } => fixed::MAX_M_I4,
                 _ => 0,
             };
@@ -399,6 +401,10 @@ impl Kernel {
     /// example int4-g32 with beams).
     pub fn gemv_name(&self, scheme: QuantScheme, m: usize, k: usize) -> &'static str {
         match (self.fixed_plan(scheme, m, k), self.inner) {
+            #[cfg(target_arch = "x86_64")]
+            (Some(_), Inner::Avx2(_)) if scheme == (QuantScheme::Int8 { group: 0 }) && m > fixed::MAX_M_AVX2 => {
+                "x86_64-i8fx16-avx2"
+            }
             (Some(_), _) => self.decode_name(scheme),
             // The amx kernel's GEMV is the AVX-512 one.
             #[cfg(target_arch = "x86_64")]
@@ -446,7 +452,11 @@ impl Kernel {
         match scheme {
             #[cfg(target_arch = "x86_64")]
             QuantScheme::Int8 { .. } if matches!(self.inner, Inner::Avx2(_)) => {
-                fixed::FixedX::pack_words(x, m, k).map(fixed::Packed::I8)
+                if m <= fixed::MAX_M_AVX2 {
+                    fixed::FixedX::pack_words(x, m, k).map(fixed::Packed::I8)
+                } else {
+                    fixed::FixedX::pack_words16(x, m, k).map(fixed::Packed::I8W16)
+                }
             }
             #[cfg(target_arch = "x86_64")]
             _ if matches!(self.inner, Inner::Avx2(_)) => fixed::FixedI4::pack_words(x, m, k).map(fixed::Packed::I4),
@@ -481,6 +491,8 @@ impl Kernel {
             (Inner::Avx2(isa), fixed::Packed::I8(xp)) => x86_64_avx2::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx2(isa), fixed::Packed::I4(xp)) => x86_64_avx2::gemv_fixed_i4(isa, xp, w, out),
+            #[cfg(target_arch = "x86_64")]
+            (Inner::Avx2(isa), fixed::Packed::I8W16(xp)) => x86_64_avx2::gemv_fixed_w16(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]
             (Inner::Avx512(isa), fixed::Packed::I8(xp)) => x86_64_avx512::gemv_fixed(isa, xp, w, out),
             #[cfg(target_arch = "x86_64")]

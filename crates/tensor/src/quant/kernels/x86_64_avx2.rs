@@ -1347,6 +1347,150 @@ pub(super) fn gemv_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mu
     }
 }
 
+/// Weights per chunk of [`dot_rows_w16`], after which its i32 lanes are
+/// added into i64: one `vpmaddwd` pair per 16 weights, `|q₀·x₀ + q₁·x₁| ≤ 2
+/// · 128 · QMAX16 = 8 388 352`, and 256 of them (4096 weights) stay below
+/// 2³¹.
+const W16_CHUNK: usize = 4096;
+
+/// `Σ_j q[r][j] · x_q[i][j]` (exact) for `RB` int8 weight rows of stride
+/// `k` and `MX` activation rows of 16-bit words (`x[i]`, zero-padded to a
+/// multiple of 16): per 16 weights, one widening to i16 per weight row
+/// (shared by the activation rows), one word load per activation row, and
+/// one `vpmaddwd` + `vpaddd` per pair. The last `k % 16` weights of each
+/// row go through a zero-padded copy. Returns `[i][r]`.
+///
+/// # Safety
+/// `w..w + RB·k` readable; each `x[i]` readable for `k` rounded up to 16;
+/// features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn dot_rows_w16<const RB: usize, const MX: usize>(
+    x: [*const i16; MX],
+    k: usize,
+    w: *const i8,
+) -> [[i64; RB]; MX] {
+    let mut tot = [[0i64; RB]; MX];
+    let mut c0 = 0;
+    while c0 < k {
+        let c1 = (c0 + W16_CHUNK).min(k);
+        let mut acc = [[_mm256_setzero_si256(); RB]; MX];
+        let mut step = |j: usize, wv: [__m256i; RB]| {
+            for i in 0..MX {
+                // SAFETY: j + 16 <= k rounded up to 16: inside the padded words.
+                let xv = unsafe { _mm256_loadu_si256(x[i].add(j).cast()) };
+                for r in 0..RB {
+                    acc[i][r] = _mm256_add_epi32(acc[i][r], _mm256_madd_epi16(wv[r], xv));
+                }
+            }
+        };
+        let mut j = c0;
+        while j + 16 <= c1 {
+            if j % 64 == 0 {
+                for r in 0..RB {
+                    // The same weights of the next block into L2, as `dot_rows_words`.
+                    _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add((RB + r) * k + j).cast());
+                }
+            }
+            // SAFETY: weights j..j + 16 of each row r, inside it (j + 16 <= k).
+            let wv =
+                core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * k + j).cast()) }));
+            step(j, wv);
+            j += 16;
+        }
+        if j < c1 {
+            // Only the row's last chunk ends before a multiple of 16.
+            let len = c1 - j;
+            let wv = core::array::from_fn(|r| {
+                // SAFETY: weights j..k of row r (len < 16 of them).
+                let buf = unsafe { pad::<_, 16>(w.add(r * k + j), len) };
+                // SAFETY: 16 bytes of a stack buffer.
+                _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
+            });
+            step(j, wv);
+        }
+        for (t, a) in tot.iter_mut().zip(&acc) {
+            for (t, &a) in t.iter_mut().zip(a) {
+                *t += hsum_i64(a);
+            }
+        }
+        c0 = c1;
+    }
+    tot
+}
+
+/// Per-channel int8 GEMV of several activation rows (beams) on 16-bit
+/// fixed point (`x86_64-i8fx16-avx2`): `out[i][r] = xp.finish(i, Σ_j
+/// q[r][j] · x_q[i][j], s[r])` for the words of [`FixedX::pack_words16`],
+/// the integer sums exact, so bit-identical to the twin `fixed::gemv_i8` on
+/// that packing. Up to 4 activation rows at a time against 2 weight rows (8
+/// i32 accumulators), more rows in further passes over the task's block
+/// (from L2): 5 rows in one pass (10 accumulators) measured slower, 72–78
+/// against 94–104 G multiply-adds/s (Zen 3, 2 threads, the decode shapes,
+/// alternating). Against the f32 GEMV (two FMAs per 16 weights and row,
+/// plus the shared widening to f32), 5 rows: 90–102 against 35–42 median.
+///
+/// # Panics
+/// If `w` is not per-channel int8, `xp` has no 16-bit words or another
+/// number of rows than `out`, or as [`gemv`].
+pub(super) fn gemv_fixed_w16(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+    let Rows::I8(_, _) = w else { panic!("gemv_fixed_w16: per-channel int8 weights only") };
+    let (m, k) = (out.len(), xp.k());
+    super::check_fixed_shapes(out, xp.m(), k, w);
+    let mut i0 = 0;
+    while i0 < m {
+        let mx = (m - i0).min(W16_MX);
+        let outs = &mut out[i0..i0 + mx];
+        match mx {
+            1 => w16_rows::<1>(isa, xp, i0, w, outs),
+            2 => w16_rows::<2>(isa, xp, i0, w, outs),
+            3 => w16_rows::<3>(isa, xp, i0, w, outs),
+            _ => w16_rows::<W16_MX>(isa, xp, i0, w, outs),
+        }
+        i0 += mx;
+    }
+}
+
+/// Activation rows per pass of [`gemv_fixed_w16`].
+const W16_MX: usize = 4;
+
+/// [`gemv_fixed_w16`] for the `MX` activation rows `i0..i0 + MX` of `xp`
+/// (`outs`, shapes checked): weight rows in pairs, the last one alone.
+fn w16_rows<const MX: usize>(_isa: Avx2Isa, xp: &FixedX, i0: usize, w: Rows<'_>, outs: &mut [&mut [f32]]) {
+    let Rows::I8(q, s) = w else { unreachable!("checked by gemv_fixed_w16") };
+    let k = xp.k();
+    let n = outs[0].len();
+    let x: [*const i16; MX] = core::array::from_fn(|i| {
+        let row = xp.words16(i0 + i);
+        assert!(row.len() >= k.next_multiple_of(16), "gemv_fixed_w16: words");
+        row.as_ptr()
+    });
+    let mut r0 = 0;
+    while r0 < n {
+        let p = q[r0 * k..].as_ptr();
+        // SAFETY: `_isa` proves the features; `check_rows` gives rows
+        // r0..r0 + RB (<= n) their k weights; the words were asserted.
+        let rb = unsafe {
+            if r0 + 2 <= n {
+                let d = dot_rows_w16::<2, MX>(x, k, p);
+                for (i, d) in d.into_iter().enumerate() {
+                    for (r, d) in d.into_iter().enumerate() {
+                        outs[i][r0 + r] = xp.finish(i0 + i, d, s[r0 + r]);
+                    }
+                }
+                2
+            } else {
+                let d = dot_rows_w16::<1, MX>(x, k, p);
+                for (i, [d]) in d.into_iter().enumerate() {
+                    outs[i][r0] = xp.finish(i0 + i, d, s[r0]);
+                }
+                1
+            }
+        };
+        r0 += rb;
+    }
+}
+
 /// `Σ u · x_q` over one int4 block (32 weights, 16 bytes at `w`) as 8
 /// lanes of 4 products each (`u = q + 8`, the stored nibble), exact i32
 /// (`|·| ≤ 4 · 15 · 2¹⁵`): the low nibbles (weights 0..16) against words
