@@ -1442,10 +1442,10 @@ pub(super) fn gemv_fixed_w16(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [
         let mx = (m - i0).min(W16_MX);
         let outs = &mut out[i0..i0 + mx];
         match mx {
-            1 => w16_rows::<1>(isa, xp, i0, w, outs),
-            2 => w16_rows::<2>(isa, xp, i0, w, outs),
-            3 => w16_rows::<3>(isa, xp, i0, w, outs),
-            _ => w16_rows::<W16_MX>(isa, xp, i0, w, outs),
+            1 => w16_rows::<1, 4>(isa, xp, i0, w, outs),
+            2 => w16_rows::<2, 2>(isa, xp, i0, w, outs),
+            3 => w16_rows::<3, 2>(isa, xp, i0, w, outs),
+            _ => w16_rows::<W16_MX, 2>(isa, xp, i0, w, outs),
         }
         i0 += mx;
     }
@@ -1455,8 +1455,14 @@ pub(super) fn gemv_fixed_w16(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [
 const W16_MX: usize = 4;
 
 /// [`gemv_fixed_w16`] for the `MX` activation rows `i0..i0 + MX` of `xp`
-/// (`outs`, shapes checked): weight rows in pairs, the last one alone.
-fn w16_rows<const MX: usize>(_isa: Avx2Isa, xp: &FixedX, i0: usize, w: Rows<'_>, outs: &mut [&mut [f32]]) {
+/// (`outs`, shapes checked): weight rows `RB` at a time, the rest alone.
+fn w16_rows<const MX: usize, const RB: usize>(
+    _isa: Avx2Isa,
+    xp: &FixedX,
+    i0: usize,
+    w: Rows<'_>,
+    outs: &mut [&mut [f32]],
+) {
     let Rows::I8(q, s) = w else { unreachable!("checked by gemv_fixed_w16") };
     let k = xp.k();
     let n = outs[0].len();
@@ -1471,14 +1477,14 @@ fn w16_rows<const MX: usize>(_isa: Avx2Isa, xp: &FixedX, i0: usize, w: Rows<'_>,
         // SAFETY: `_isa` proves the features; `check_rows` gives rows
         // r0..r0 + RB (<= n) their k weights; the words were asserted.
         let rb = unsafe {
-            if r0 + 2 <= n {
-                let d = dot_rows_w16::<2, MX>(x, k, p);
+            if r0 + RB <= n {
+                let d = dot_rows_w16::<RB, MX>(x, k, p);
                 for (i, d) in d.into_iter().enumerate() {
                     for (r, d) in d.into_iter().enumerate() {
                         outs[i][r0 + r] = xp.finish(i0 + i, d, s[r0 + r]);
                     }
                 }
-                2
+                RB
             } else {
                 let d = dot_rows_w16::<1, MX>(x, k, p);
                 for (i, [d]) in d.into_iter().enumerate() {
