@@ -1046,22 +1046,14 @@ unsafe fn gemm_fixed_tile<const NW: usize>(
                 }
             }
         };
-        // Four steps per iteration (the loop's own uops are not free next to
-        // 8–12 `vpmaddwd` and as many `vpaddd` per step), one prefetch.
-        let mut t = t0;
-        while t + 4 <= t1 {
+        // One step per iteration: unrolled four times, the loop spilled
+        // its 12 accumulators to the stack (one thread, 64 × 2560², four
+        // alternating rounds: 59–61 against 50–54 G multiply-adds/s best).
+        for t in t0..t1 {
             step(t);
-            step(t + 1);
-            step(t + 2);
-            step(t + 3);
-            if 16 * t < pf.len() {
+            if t % 4 == 0 && 16 * t < pf.len() {
                 _mm_prefetch::<_MM_HINT_T0>(pf.as_ptr().wrapping_add(16 * t).cast());
             }
-            t += 4;
-        }
-        while t < t1 {
-            step(t);
-            t += 1;
         }
         for (tj, aj) in tot.iter_mut().zip(&acc) {
             for (h, &a) in aj.iter().enumerate() {
@@ -1106,8 +1098,9 @@ thread_local! {
 /// register-only loop there, 12 `vpmaddwd` + 12 `vpaddd` ran 1.3 `vpmaddwd`
 /// per cycle (53–60 G multiply-adds/s on one core) against 42–45 for FMAs.
 /// The GEMM reaches that: int8, a temporary harness, alternating, one thread
-/// 64 × 2560² 52–55 against 39–41 on f32 panels; two threads, 64 × 2560²
-/// best 96–103 against 80–84, 300 × 2560² 96–103 against 82–84.
+/// 64 × 2560² 52–55 against 39–41 on f32 panels (59–61 since the loop no
+/// longer spills); two threads, 64 × 2560² best 96–103 against 80–84, 300 ×
+/// 2560² 96–103 against 82–84.
 ///
 /// # Panics
 /// If `w` is not per-channel int8, `xp` has no pair panels or another
