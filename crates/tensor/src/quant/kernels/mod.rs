@@ -566,7 +566,7 @@ impl Kernel {
     }
 
     /// Whether the products of `scheme` that [`Kernel::gemm`] runs
-    /// ([`Kernel::small_gemm`]) run on 16-bit fixed-point activations instead
+    /// ([`Kernel::small_gemm_q`]) run on 16-bit fixed-point activations instead
     /// ([`Kernel::pack_gemm_fixed`], [`Kernel::gemm_fixed`]): per-channel int8
     /// with AVX2 (`x86_64-i8fx16-avx2-panel`).
     pub(crate) fn fixed_gemm(&self, scheme: QuantScheme) -> bool {
@@ -580,9 +580,10 @@ impl Kernel {
 
     /// Packs `x[m, k]` as the 16-bit fixed-point pair panels of
     /// [`Kernel::gemm_fixed`] where this kernel runs the product that way
-    /// ([`Kernel::fixed_gemm`] and [`Kernel::small_gemm`]); `None` otherwise,
-    /// or when a value is not finite (then [`Kernel::gemm`] runs it, which
-    /// propagates NaN and infinity).
+    /// ([`Kernel::fixed_gemm`] and [`Kernel::small_gemm_q`]); `None`
+    /// otherwise, or when a value is not finite or a row is longer than
+    /// `fixed::MAX_K` (then [`Kernel::gemm`] runs it on f32 panels, which
+    /// propagate NaN and infinity, also past [`SMALL_GEMM_MAX_MK`]).
     pub(crate) fn pack_gemm_fixed(&self, scheme: QuantScheme, x: &[f32], m: usize, k: usize) -> Option<fixed::FixedX> {
         if !self.fixed_gemm(scheme) || !self.small_gemm_q(scheme, m, k) {
             return None;
