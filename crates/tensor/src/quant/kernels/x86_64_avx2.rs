@@ -1217,6 +1217,49 @@ fn hsum_i64(v: __m256i) -> i64 {
     t.iter().map(|&x| i64::from(x)).sum()
 }
 
+/// Calls `step(j, wv)` for the 16-weight steps `j` of columns `c0..c1` of
+/// `RB` int8 weight rows of stride `k` at `w`, `wv[r]` row `r`'s weights `j..j
+/// + 16` widened to i16 (`vpmovsxbw`); a last step shorter than 16 (only at
+/// `c1 = k`) through a zero-padded copy. Every fourth step asks for the same
+/// columns of the next `RB` rows into L2 (see the prefetch note above).
+///
+/// # Safety
+/// `w..w + RB·k` readable, `c0 % 16 == 0`, `c1 <= k`, and `c1 % 16 == 0` or
+/// `c1 == k`; features present.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[inline]
+unsafe fn widened_steps<const RB: usize>(
+    w: *const i8,
+    k: usize,
+    (c0, c1): (usize, usize),
+    mut step: impl FnMut(usize, [__m256i; RB]),
+) {
+    let mut j = c0;
+    while j + 16 <= c1 {
+        if j % 64 == 0 {
+            for r in 0..RB {
+                // The same weights of the next block into L2. A hint only: past
+                // the task's last block it is another task's rows, or none.
+                _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add((RB + r) * k + j).cast());
+            }
+        }
+        // SAFETY: weights j..j + 16 of each row r, inside it (j + 16 <= k).
+        let wv = core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * k + j).cast()) }));
+        step(j, wv);
+        j += 16;
+    }
+    if j < c1 {
+        let len = c1 - j;
+        let wv = core::array::from_fn(|r| {
+            // SAFETY: weights j..k of row r (len < 16 of them).
+            let buf = unsafe { pad::<_, 16>(w.add(r * k + j), len) };
+            // SAFETY: 16 bytes of a stack buffer.
+            _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
+        });
+        step(j, wv);
+    }
+}
+
 /// `Σ_j q[r][j] · x_q[j]` (exact) for `RB` int8 weight rows of stride `k`
 /// and one activation row given as its word planes `lo`, `hi` (`x_q = lo +
 /// 2¹²·hi`, zero-padded to a multiple of 16): per 16 weights, one widening
@@ -1235,34 +1278,8 @@ unsafe fn dot_rows_words<const RB: usize>(lo: *const i16, hi: *const i16, k: usi
         let c1 = (c0 + FX_CHUNK).min(k);
         let mut al = [_mm256_setzero_si256(); RB];
         let mut ah = [_mm256_setzero_si256(); RB];
-        let mut j = c0;
-        while j + 16 <= c1 {
-            if j % 64 == 0 {
-                for r in 0..RB {
-                    // The same weights of the next block into L2. A hint only: past
-                    // the task's last block it is another task's rows, or none.
-                    _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add((RB + r) * k + j).cast());
-                }
-            }
-            // SAFETY: weights j..j + 16 of each row r, inside it (j + 16 <= k).
-            let wv =
-                core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * k + j).cast()) }));
-            // SAFETY: j + 16 <= k: inside the planes.
-            unsafe { words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah) };
-            j += 16;
-        }
-        if j < c1 {
-            // Only the row's last chunk ends before a multiple of 16.
-            let len = c1 - j;
-            let wv = core::array::from_fn(|r| {
-                // SAFETY: weights j..k of row r (len < 16 of them).
-                let buf = unsafe { pad::<_, 16>(w.add(r * k + j), len) };
-                // SAFETY: 16 bytes of a stack buffer.
-                _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
-            });
-            // SAFETY: j + 16 <= k rounded up to 16: inside the padded planes.
-            unsafe { words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah) };
-        }
+        // SAFETY: the caller's rows; j + 16 <= k rounded up to 16: inside the planes.
+        unsafe { widened_steps::<RB>(w, k, (c0, c1), |j, wv| words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah)) };
         for r in 0..RB {
             tot[r] += hsum_i64(al[r]) + (hsum_i64(ah[r]) << 12);
         }
@@ -1377,31 +1394,8 @@ unsafe fn dot_rows_w16<const RB: usize, const MX: usize>(
                 }
             }
         };
-        let mut j = c0;
-        while j + 16 <= c1 {
-            if j % 64 == 0 {
-                for r in 0..RB {
-                    // The same weights of the next block into L2, as `dot_rows_words`.
-                    _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add((RB + r) * k + j).cast());
-                }
-            }
-            // SAFETY: weights j..j + 16 of each row r, inside it (j + 16 <= k).
-            let wv =
-                core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * k + j).cast()) }));
-            step(j, wv);
-            j += 16;
-        }
-        if j < c1 {
-            // Only the row's last chunk ends before a multiple of 16.
-            let len = c1 - j;
-            let wv = core::array::from_fn(|r| {
-                // SAFETY: weights j..k of row r (len < 16 of them).
-                let buf = unsafe { pad::<_, 16>(w.add(r * k + j), len) };
-                // SAFETY: 16 bytes of a stack buffer.
-                _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
-            });
-            step(j, wv);
-        }
+        // SAFETY: the caller's rows.
+        unsafe { widened_steps::<RB>(w, k, (c0, c1), &mut step) };
         for (t, a) in tot.iter_mut().zip(&acc) {
             for (t, &a) in t.iter_mut().zip(a) {
                 *t += hsum_i64(a);
