@@ -1105,7 +1105,7 @@ thread_local! {
 /// # Panics
 /// If `w` is not per-channel int8, `xp` has no pair panels or another
 /// number of rows than `out`, or as [`gemm`].
-pub(super) fn gemm_fixed(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
+pub(super) fn gemm_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut [f32]]) {
     let Rows::I8(q, s) = w else { panic!("gemm_fixed: per-channel int8 weights only") };
     let (m, k) = (xp.m(), xp.k());
     let n = super::check_fixed_shapes(out, m, k, w);
@@ -1118,28 +1118,20 @@ pub(super) fn gemm_fixed(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut
     let mut j0 = 0;
     while j0 < n {
         let nw = FGW.min(n - j0);
-        // SAFETY: `isa` proves the features.
+        // SAFETY: `_isa` proves the features.
         unsafe { widen_rows(&q[j0 * k..(j0 + nw) * k], k, kw, &mut buf[..nw * kw]) };
         let pf = next_tile_bytes(w, k, j0 + nw, n);
         for p in 0..m.div_ceil(super::fixed::PAIR_PANEL) {
-            let xt = xp.pair_panel(p).as_ptr();
-            // SAFETY: `isa` proves the features; the panel holds 32 · pairs
-            // words, each widened row kw = 2 · pairs.
-            let tot = unsafe {
+            let tile = (&buf[..nw * kw], kw, pf);
+            // SAFETY: `_isa` proves the features; `buf` holds nw widened rows of kw.
+            unsafe {
                 match nw {
-                    6 => gemm_fixed_into::<6>(isa, xt, &buf, kw, pairs, pf),
-                    5 => gemm_fixed_into::<5>(isa, xt, &buf, kw, pairs, pf),
-                    4 => gemm_fixed_into::<4>(isa, xt, &buf, kw, pairs, pf),
-                    3 => gemm_fixed_into::<3>(isa, xt, &buf, kw, pairs, pf),
-                    2 => gemm_fixed_into::<2>(isa, xt, &buf, kw, pairs, pf),
-                    _ => gemm_fixed_into::<1>(isa, xt, &buf, kw, pairs, pf),
-                }
-            };
-            let rows = (m - 16 * p).min(16);
-            for (j, t) in tot.iter().take(nw).enumerate() {
-                for (l, &d) in t[..rows].iter().enumerate() {
-                    // |d| < 2⁵³: an exact integer.
-                    out[16 * p + l][j0 + j] = xp.finish(16 * p + l, d as i64, s[j0 + j]);
+                    6 => gemm_fixed_into::<6>(xp, p, tile, (j0, s), out),
+                    5 => gemm_fixed_into::<5>(xp, p, tile, (j0, s), out),
+                    4 => gemm_fixed_into::<4>(xp, p, tile, (j0, s), out),
+                    3 => gemm_fixed_into::<3>(xp, p, tile, (j0, s), out),
+                    2 => gemm_fixed_into::<2>(xp, p, tile, (j0, s), out),
+                    _ => gemm_fixed_into::<1>(xp, p, tile, (j0, s), out),
                 }
             }
         }
@@ -1148,26 +1140,34 @@ pub(super) fn gemm_fixed(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mut
     super::give_back(&GEMM_W16, buf);
 }
 
-/// [`gemm_fixed_tile`] for the first `NW` widened rows of `buf` (stride
-/// `kw`), as an array of [`FGW`] (the rows past `NW` zero).
+/// [`gemm_fixed_tile`] for the `NW` widened weight rows `j0..j0 + NW` in
+/// `buf` (stride `kw`) and pair panel `p` of `xp`, written to the output
+/// rows that exist (as [`gemm_tile_into`] does for f32 panels), each scaled
+/// by its row's `s`.
 ///
 /// # Safety
-/// `xt..+32 · pairs` readable, `buf` at least `NW · kw` words with `kw >=
-/// 2 · pairs`; features present.
+/// `buf` holds `NW` rows of `kw >= 2 · pairs` words; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 unsafe fn gemm_fixed_into<const NW: usize>(
-    _isa: Avx2Isa,
-    xt: *const i16,
-    buf: &[i16],
-    kw: usize,
-    pairs: usize,
-    pf: &[u8],
-) -> [[f64; 16]; FGW] {
-    assert!(buf.len() >= NW * kw && kw >= 2 * pairs && NW <= FGW);
+    xp: &FixedX,
+    p: usize,
+    (buf, kw, pf): (&[i16], usize, &[u8]),
+    (j0, s): (usize, &[f32]),
+    out: &mut [&mut [f32]],
+) {
+    let pairs = xp.pairs();
+    assert!(buf.len() >= NW * kw && kw >= 2 * pairs);
     let wp: [*const i16; NW] = core::array::from_fn(|j| buf[j * kw..].as_ptr());
-    // SAFETY: the caller's panel; rows of kw >= 2 · pairs words (asserted).
-    let t = unsafe { gemm_fixed_tile::<NW>(xt, wp, pairs, pf) };
-    core::array::from_fn(|j| if j < NW { t[j] } else { [0.0; 16] })
+    // SAFETY: the panel holds 32 · pairs words (`FixedX::pair_panel`), each
+    // widened row kw >= 2 · pairs (asserted); the caller's features.
+    let tot = unsafe { gemm_fixed_tile::<NW>(xp.pair_panel(p).as_ptr(), wp, pairs, pf) };
+    let rows = (xp.m() - 16 * p).min(16);
+    for (j, t) in tot.iter().enumerate() {
+        for (l, &d) in t[..rows].iter().enumerate() {
+            // |d| < 2⁵³: an exact integer.
+            out[16 * p + l][j0 + j] = xp.finish(16 * p + l, d as i64, s[j0 + j]);
+        }
+    }
 }
 
 /// Weight rows per block of [`dot_rows_words`]: 4 rows × 2 words = 8
