@@ -1204,6 +1204,18 @@ const FX_CHUNK: usize = 32768;
 // 15.7–16.1, two rows ahead (kept) 14.9–15.0 / 16.0–16.2 / 16.3, four
 // 15.1–15.2 / 16.2–16.6 / 15.8–16.3.
 
+//
+// Streams (Zen 3): blocks of 4 consecutive rows make 4 streams that restart
+// every 10 KB. So the int8 GEMVs take a task's rows in `RB` streams of
+// consecutive rows instead (rows `t + r·sr`, `sr = n / RB`), each asking for
+// its next row. Plain AVX2 reads of the int8 model file, 2 threads,
+// tasks of 100 rows of 2560 bytes (a temporary harness, GB/s, two windows):
+// 4-row blocks 24.5–26.8 / 20.9–26.8, 4 streams 29.3–30.3 / 28.8–30.0,
+// against 29.1–31.2 for 4 streams of half a gigabyte each. The m = 1 GEMV,
+// 2 threads, weights from DRAM (median G weights/s, three alternating
+// rounds): 1 × 40960 × 2560 21.2–25.5 against 32.1–34.4, 1 × 10240² 27.8–30.5
+// against 30.8–35.4. Beams (compute-bound) measured the same either way.
+
 /// Rows ahead that [`dot_row_i4g_words`] prefetches.
 const I4_PF_ROWS: usize = 2;
 
@@ -1218,19 +1230,20 @@ fn hsum_i64(v: __m256i) -> i64 {
 }
 
 /// Calls `step(j, wv)` for the 16-weight steps `j` of columns `c0..c1` of
-/// `RB` int8 weight rows of stride `k` at `w`, `wv[r]` row `r`'s weights `j..j
-/// + 16` widened to i16 (`vpmovsxbw`); a last step shorter than 16 (only at
-/// `c1 = k`) through a zero-padded copy. Every fourth step asks for the same
-/// columns of the next `RB` rows into L2 (see the prefetch note above).
+/// `RB` int8 weight rows of `k` weights, row `r` at `w + r·stride`, `wv[r]`
+/// row `r`'s weights `j..j + 16` widened to i16 (`vpmovsxbw`); a last step
+/// shorter than 16 (only at `c1 = k`) through a zero-padded copy. Every
+/// fourth step asks for the same columns of the row after each (`k` bytes
+/// on, the next row of its stream) into L2 (see the prefetch note above).
 ///
 /// # Safety
-/// `w..w + RB·k` readable, `c0 % 16 == 0`, `c1 <= k`, and `c1 % 16 == 0` or
-/// `c1 == k`; features present.
+/// Each row `w + r·stride .. + k` readable, `c0 % 16 == 0`, `c1 <= k`, and
+/// `c1 % 16 == 0` or `c1 == k`; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
 unsafe fn widened_steps<const RB: usize>(
     w: *const i8,
-    k: usize,
+    (stride, k): (usize, usize),
     (c0, c1): (usize, usize),
     mut step: impl FnMut(usize, [__m256i; RB]),
 ) {
@@ -1238,13 +1251,14 @@ unsafe fn widened_steps<const RB: usize>(
     while j + 16 <= c1 {
         if j % 64 == 0 {
             for r in 0..RB {
-                // The same weights of the next block into L2. A hint only: past
-                // the task's last block it is another task's rows, or none.
-                _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add((RB + r) * k + j).cast());
+                // A hint only: past the task's last rows it is another
+                // task's, or none.
+                _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(r * stride + k + j).cast());
             }
         }
         // SAFETY: weights j..j + 16 of each row r, inside it (j + 16 <= k).
-        let wv = core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * k + j).cast()) }));
+        let wv =
+            core::array::from_fn(|r| _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(w.add(r * stride + j).cast()) }));
         step(j, wv);
         j += 16;
     }
@@ -1252,7 +1266,7 @@ unsafe fn widened_steps<const RB: usize>(
         let len = c1 - j;
         let wv = core::array::from_fn(|r| {
             // SAFETY: weights j..k of row r (len < 16 of them).
-            let buf = unsafe { pad::<_, 16>(w.add(r * k + j), len) };
+            let buf = unsafe { pad::<_, 16>(w.add(r * stride + j), len) };
             // SAFETY: 16 bytes of a stack buffer.
             _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(buf.as_ptr().cast()) })
         });
@@ -1260,18 +1274,25 @@ unsafe fn widened_steps<const RB: usize>(
     }
 }
 
-/// `Σ_j q[r][j] · x_q[j]` (exact) for `RB` int8 weight rows of stride `k`
-/// and one activation row given as its word planes `lo`, `hi` (`x_q = lo +
-/// 2¹²·hi`, zero-padded to a multiple of 16): per 16 weights, one widening
-/// to i16 (`vpmovsxbw`) and one `vpmaddwd` per word and row. The last
-/// `k % 16` weights of each row go through a zero-padded copy.
+/// `Σ_j q[r][j] · x_q[j]` (exact) for `RB` int8 weight rows of `k` weights,
+/// row `r` at `w + r·stride`, and one activation row given as its word
+/// planes `lo`, `hi` (`x_q = lo + 2¹²·hi`, zero-padded to a multiple of 16):
+/// per 16 weights, one widening to i16 (`vpmovsxbw`) and one `vpmaddwd` per
+/// word and row. The last `k % 16` weights of each row go through a
+/// zero-padded copy. Each row's next row (`k` bytes on) is prefetched.
 ///
 /// # Safety
-/// `w..w + RB·k` readable; `lo` and `hi` readable for `k` rounded up to 16;
-/// features present.
+/// Rows `w + r·stride .. + k` readable; `lo` and `hi` readable for `k`
+/// rounded up to 16; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn dot_rows_words<const RB: usize>(lo: *const i16, hi: *const i16, k: usize, w: *const i8) -> [i64; RB] {
+unsafe fn dot_rows_words<const RB: usize>(
+    lo: *const i16,
+    hi: *const i16,
+    k: usize,
+    w: *const i8,
+    stride: usize,
+) -> [i64; RB] {
     let mut tot = [0i64; RB];
     let mut c0 = 0;
     while c0 < k {
@@ -1279,7 +1300,11 @@ unsafe fn dot_rows_words<const RB: usize>(lo: *const i16, hi: *const i16, k: usi
         let mut al = [_mm256_setzero_si256(); RB];
         let mut ah = [_mm256_setzero_si256(); RB];
         // SAFETY: the caller's rows; j + 16 <= k rounded up to 16: inside the planes.
-        unsafe { widened_steps::<RB>(w, k, (c0, c1), |j, wv| words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah)) };
+        unsafe {
+            widened_steps::<RB>(w, (stride, k), (c0, c1), |j, wv| {
+                words_step(lo.add(j), hi.add(j), wv, &mut al, &mut ah)
+            });
+        }
         for r in 0..RB {
             tot[r] += hsum_i64(al[r]) + (hsum_i64(ah[r]) << 12);
         }
@@ -1334,25 +1359,21 @@ pub(super) fn gemv_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mu
     for (i, o) in out.iter_mut().enumerate() {
         let (lo, hi) = xp.words(i);
         assert!(lo.len() >= k.next_multiple_of(16) && hi.len() == lo.len(), "gemv_fixed: word planes");
-        let mut r0 = 0;
-        while r0 < n {
-            let p = q[r0 * k..].as_ptr();
+        // Rows t, t + sr, t + 2·sr, t + 3·sr at a time: FX_RB streams, each
+        // through consecutive rows (see the prefetch note above).
+        let sr = n / FX_RB;
+        for t in 0..sr {
             // SAFETY: `_isa` proves the features; `check_rows` gives rows
-            // r0..r0 + RB (< n) their k weights; the planes were asserted.
-            let rb = unsafe {
-                if r0 + FX_RB <= n {
-                    let d = dot_rows_words::<FX_RB>(lo.as_ptr(), hi.as_ptr(), k, p);
-                    for (r, d) in d.into_iter().enumerate() {
-                        o[r0 + r] = xp.finish(i, d, s[r0 + r]);
-                    }
-                    FX_RB
-                } else {
-                    let [d] = dot_rows_words::<1>(lo.as_ptr(), hi.as_ptr(), k, p);
-                    o[r0] = xp.finish(i, d, s[r0]);
-                    1
-                }
-            };
-            r0 += rb;
+            // t + r·sr < FX_RB·sr <= n their k weights; the planes were asserted.
+            let d = unsafe { dot_rows_words::<FX_RB>(lo.as_ptr(), hi.as_ptr(), k, q[t * k..].as_ptr(), sr * k) };
+            for (r, d) in d.into_iter().enumerate() {
+                o[t + r * sr] = xp.finish(i, d, s[t + r * sr]);
+            }
+        }
+        for r in FX_RB * sr..n {
+            // SAFETY: as above, row r < n.
+            let [d] = unsafe { dot_rows_words::<1>(lo.as_ptr(), hi.as_ptr(), k, q[r * k..].as_ptr(), k) };
+            o[r] = xp.finish(i, d, s[r]);
         }
     }
 }
@@ -1368,17 +1389,19 @@ const W16_CHUNK: usize = 4096;
 /// multiple of 16): per 16 weights, one widening to i16 per weight row
 /// (shared by the activation rows), one word load per activation row, and
 /// one `vpmaddwd` + `vpaddd` per pair. The last `k % 16` weights of each
-/// row go through a zero-padded copy. Returns `[i][r]`.
+/// row go through a zero-padded copy. Row `r` is at `w + r·stride`, and
+/// each row's next row (`k` bytes on) is prefetched. Returns `[i][r]`.
 ///
 /// # Safety
-/// `w..w + RB·k` readable; each `x[i]` readable for `k` rounded up to 16;
-/// features present.
+/// Rows `w + r·stride .. + k` readable; each `x[i]` readable for `k`
+/// rounded up to 16; features present.
 #[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
 unsafe fn dot_rows_w16<const RB: usize, const MX: usize>(
     x: [*const i16; MX],
     k: usize,
     w: *const i8,
+    stride: usize,
 ) -> [[i64; RB]; MX] {
     let mut tot = [[0i64; RB]; MX];
     let mut c0 = 0;
@@ -1395,7 +1418,7 @@ unsafe fn dot_rows_w16<const RB: usize, const MX: usize>(
             }
         };
         // SAFETY: the caller's rows.
-        unsafe { widened_steps::<RB>(w, k, (c0, c1), &mut step) };
+        unsafe { widened_steps::<RB>(w, (stride, k), (c0, c1), &mut step) };
         for (t, a) in tot.iter_mut().zip(&acc) {
             for (t, &a) in t.iter_mut().zip(a) {
                 *t += hsum_i64(a);
@@ -1458,29 +1481,24 @@ fn w16_rows<const MX: usize, const RB: usize>(
         assert!(row.len() >= k.next_multiple_of(16), "gemv_fixed_w16: words");
         row.as_ptr()
     });
-    let mut r0 = 0;
-    while r0 < n {
-        let p = q[r0 * k..].as_ptr();
+    // Rows t + r·sr, r < RB, at a time: RB streams, as in `gemv_fixed`.
+    let sr = n / RB;
+    for t in 0..sr {
         // SAFETY: `_isa` proves the features; `check_rows` gives rows
-        // r0..r0 + RB (<= n) their k weights; the words were asserted.
-        let rb = unsafe {
-            if r0 + RB <= n {
-                let d = dot_rows_w16::<RB, MX>(x, k, p);
-                for (i, d) in d.into_iter().enumerate() {
-                    for (r, d) in d.into_iter().enumerate() {
-                        outs[i][r0 + r] = xp.finish(i0 + i, d, s[r0 + r]);
-                    }
-                }
-                RB
-            } else {
-                let d = dot_rows_w16::<1, MX>(x, k, p);
-                for (i, [d]) in d.into_iter().enumerate() {
-                    outs[i][r0] = xp.finish(i0 + i, d, s[r0]);
-                }
-                1
+        // t + r·sr < RB·sr <= n their k weights; the words were asserted.
+        let d = unsafe { dot_rows_w16::<RB, MX>(x, k, q[t * k..].as_ptr(), sr * k) };
+        for (i, d) in d.into_iter().enumerate() {
+            for (r, d) in d.into_iter().enumerate() {
+                outs[i][t + r * sr] = xp.finish(i0 + i, d, s[t + r * sr]);
             }
-        };
-        r0 += rb;
+        }
+    }
+    for r in RB * sr..n {
+        // SAFETY: as above, row r < n.
+        let d = unsafe { dot_rows_w16::<1, MX>(x, k, q[r * k..].as_ptr(), k) };
+        for (i, [d]) in d.into_iter().enumerate() {
+            outs[i][r] = xp.finish(i0 + i, d, s[r]);
+        }
     }
 }
 
