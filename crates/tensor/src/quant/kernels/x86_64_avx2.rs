@@ -1209,9 +1209,9 @@ const FX_CHUNK: usize = 32768;
 // every 10 KB. So the int8 GEMVs take a task's rows in `RB` streams of
 // consecutive rows instead (rows `t + r·sr`, `sr = n / RB`), each asking for
 // its next row. Plain AVX2 reads of the int8 model file, 2 threads,
-// tasks of 100 rows of 2560 bytes (a temporary harness, GB/s, two windows):
-// 4-row blocks 24.5–26.8 / 20.9–26.8, 4 streams 29.3–30.3 / 28.8–30.0,
-// against 29.1–31.2 for 4 streams of half a gigabyte each. The m = 1 GEMV,
+// tasks of 100 rows of 2560 bytes (a temporary harness, two rounds, GB/s):
+// 4-row blocks 24.4–26.8, 4 streams through consecutive rows 28.9–30.3,
+// 4 streams of half a gigabyte each 29.1–31.2. The m = 1 GEMV,
 // 2 threads, weights from DRAM (median G weights/s, three alternating
 // rounds): 1 × 40960 × 2560 21.2–25.5 against 32.1–34.4, 1 × 10240² 27.8–30.5
 // against 30.8–35.4. Beams (compute-bound) measured the same either way.
