@@ -1203,7 +1203,6 @@ const FX_CHUNK: usize = 32768;
 // 11.8–13.0 / 13.5–13.6 / 13.0–13.5, one row ahead 14.2–14.7 / 15.6–15.9 /
 // 15.7–16.1, two rows ahead (kept) 14.9–15.0 / 16.0–16.2 / 16.3, four
 // 15.1–15.2 / 16.2–16.6 / 15.8–16.3.
-
 //
 // Streams (Zen 3): blocks of 4 consecutive rows make 4 streams that restart
 // every 10 KB. So the int8 GEMVs take a task's rows in `RB` streams of
