@@ -1383,8 +1383,8 @@ pub(super) fn gemv_fixed(_isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [&mu
 /// 2³¹.
 const W16_CHUNK: usize = 4096;
 
-/// `Σ_j q[r][j] · x_q[i][j]` (exact) for `RB` int8 weight rows of stride
-/// `k` and `MX` activation rows of 16-bit words (`x[i]`, zero-padded to a
+/// `Σ_j q[r][j] · x_q[i][j]` (exact) for `RB` int8 weight rows of `k`
+/// weights and `MX` activation rows of 16-bit words (`x[i]`, zero-padded to a
 /// multiple of 16): per 16 weights, one widening to i16 per weight row
 /// (shared by the activation rows), one word load per activation row, and
 /// one `vpmaddwd` + `vpaddd` per pair. The last `k % 16` weights of each
@@ -1464,7 +1464,8 @@ pub(super) fn gemv_fixed_w16(isa: Avx2Isa, xp: &FixedX, w: Rows<'_>, out: &mut [
 const W16_MX: usize = 4;
 
 /// [`gemv_fixed_w16`] for the `MX` activation rows `i0..i0 + MX` of `xp`
-/// (`outs`, shapes checked): weight rows `RB` at a time, the rest alone.
+/// (`outs`, shapes checked): weight rows `RB` at a time from `RB` streams
+/// of consecutive rows, the rest alone.
 fn w16_rows<const MX: usize, const RB: usize>(
     _isa: Avx2Isa,
     xp: &FixedX,
